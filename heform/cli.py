@@ -1,0 +1,50 @@
+"""The `heform` command: one front door, one sub-command module per job.
+
+Each module in ``heform.commands`` exposes ``NAME``, ``HELP``, ``add_arguments(parser)`` and
+``run(args) -> int``; modules are imported lazily so that ``heform params`` does not pay for
+zenoh or rerun.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from typing import Final
+
+# Sub-command name -> module implementing it.
+COMMANDS: Final[dict[str, str]] = {
+    "params": "heform.commands.params",
+    "vectors": "heform.commands.vectors",
+    "bench": "heform.commands.bench",
+    "simulate": "heform.commands.simulate",
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Build the top-level parser with every sub-command registered."""
+    parser = argparse.ArgumentParser(
+        prog="heform",
+        description="Homomorphically encrypted formation control at the edge.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name, module_name in COMMANDS.items():
+        module = importlib.import_module(module_name)
+        sub_parser = sub.add_parser(name, help=module.HELP, description=module.HELP)
+        module.add_arguments(sub_parser)
+        sub_parser.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Parse ``argv`` and dispatch to the chosen sub-command."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args._run(args))
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

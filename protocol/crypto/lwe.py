@@ -1,0 +1,323 @@
+"""The paper's LWE scheme (section II.A): Enc, Dec, +, Enc2, D and ×_C, vectorised.
+
+Notation follows the paper. For a message vector m (any shape), ``enc`` returns rows
+``[b, A]`` with ``b = (−A·sk + L·m + e) mod q``; ``dec`` computes ``⌈((c·s) mod q)/L⌋`` with
+``s = [1, skᵀ]ᵀ``. ``enc2(m) = m·R + O`` with ``R = g ⊗ I_{N+1}``, ``g = [1, B, …, B^(l−1)]ᵀ``
+and ``O`` an encryption of the zero vector of length l·(N+1); ``mult`` (×_C) is
+``D(c)·Enc2(m) mod q`` where ``D`` writes each entry of c in base B (row order of R: digit-major,
+entry r = i·(N+1) + j is digit i of column j).
+
+>>> from protocol.crypto.rng import CryptoRng
+>>> rng = CryptoRng.from_seed(1)
+>>> ctx = Context.for_preset("paper")
+>>> sk = ctx.keygen(rng)
+>>> c = ctx.enc(sk, [3, -4], rng)
+>>> M = ctx.enc2(sk, [5, 6], rng)
+>>> ctx.dec(sk, ctx.mult(M, c)).tolist()
+[15, -24]
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+from typing import TYPE_CHECKING
+
+import numpy as np
+import numpy.typing as npt
+
+from protocol.crypto.errors import (
+    CiphertextShapeError,
+    ParameterMismatchError,
+    PlaintextRangeError,
+)
+from protocol.crypto.params import ParamSet, get_preset
+from protocol.crypto.ring import Elems, LimbRing, Ring, make_ring
+from protocol.crypto.rng import CryptoRng
+
+if TYPE_CHECKING:
+    from protocol.crypto.pool import ZeroPool
+
+I64 = npt.NDArray[np.int64]
+
+
+@dataclass(frozen=True, eq=False)
+class SecretKey:
+    """sk ∈ Z_q^N (or a small vector for ternary/Gaussian secrets). Never leaves its agent."""
+
+    params: ParamSet
+    data: Elems | I64
+    small: bool
+
+    def __repr__(self) -> str:  # never print key material
+        return f"SecretKey(params={self.params.name!r}, N={self.params.n}, <redacted>)"
+
+    def ints(self, ring: Ring) -> list[int]:
+        """sk as Python ints in [0, q) (vectors, reference checks)."""
+        if self.small:
+            return [int(v) % self.params.q for v in np.asarray(self.data)]
+        return [int(v) for v in ring.to_ints(self.data)]
+
+
+@dataclass(frozen=True, eq=False)
+class Ciphertext:
+    """Enc ciphertexts: logical shape (..., N+1), rows [b, A]."""
+
+    params: ParamSet
+    data: Elems
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        """Message shape (the leading axes)."""
+        return tuple(self.data.shape[: len(self.data.shape) - self._extra - 1])
+
+    @property
+    def _extra(self) -> int:
+        return 1 if self.data.dtype == np.int64 else 0
+
+
+@dataclass(frozen=True, eq=False)
+class Enc2Ciphertext:
+    """Enc2 ciphertexts: logical shape (..., l·(N+1), N+1), rows in the order of R."""
+
+    params: ParamSet
+    data: Elems
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        """Message shape (the leading axes)."""
+        extra = 1 if self.data.dtype == np.int64 else 0
+        return tuple(self.data.shape[: len(self.data.shape) - extra - 2])
+
+    @cached_property
+    def float_view(self) -> npt.NDArray[np.float64]:
+        """Limbs as float64, cached: ×_C runs through BLAS on it."""
+        return self.data.astype(np.float64)
+
+
+class Context:
+    """All operations of one parameter set, on its fastest exact ring."""
+
+    def __init__(self, params: ParamSet, *, prefer_limbs: bool = False) -> None:
+        self.params = params
+        self.ring: Ring = make_ring(params.q, prefer_limbs=prefer_limbs)
+        self.n1 = params.n + 1
+        self.l = params.n_digits
+        # g_i = B^i mod q, one element per digit
+        self._gadget = self.ring.from_ints([pow(params.base, i, params.q) for i in range(self.l)])
+        rows = np.arange(params.rows)
+        self._r_rows = rows
+        self._r_cols = rows % self.n1
+        self._r_digit = rows // self.n1
+
+    @classmethod
+    def for_preset(cls, name: str, **kw: bool) -> Context:
+        """A context for a named preset."""
+        return cls(get_preset(name), **kw)
+
+    # -- checks ---------------------------------------------------------------------------
+    def _message(self, m: object) -> I64:
+        arr = np.asarray(m)
+        if arr.dtype == object or not np.issubdtype(arr.dtype, np.integer):
+            if arr.dtype != object and np.issubdtype(arr.dtype, np.floating):
+                raise PlaintextRangeError(f"messages must be integers, got dtype {arr.dtype}")
+            try:
+                ints = [int(v) for v in arr.reshape(-1)]
+            except (TypeError, ValueError) as exc:
+                raise PlaintextRangeError(f"messages must be integers: {exc}") from None
+            self._range(ints)
+            return np.array(ints, dtype=np.int64).reshape(arr.shape)
+        arr = arr.astype(np.int64)
+        self._range_np(arr)
+        return arr
+
+    def _range(self, ints: list[int]) -> None:
+        half = self.params.p // 2
+        lo = -half if self.params.p % 2 == 0 else -half
+        hi = self.params.p - half  # exclusive
+        for v in ints:
+            if not lo <= v < hi:
+                raise PlaintextRangeError(
+                    f"message {v} outside Z_p = [{lo}, {hi}) for p = {self.params.p}"
+                )
+
+    def _range_np(self, arr: I64) -> None:
+        p = self.params.p
+        lo, hi = -(p // 2), p - p // 2
+        bad = (arr < lo) | (arr >= hi)
+        if bad.any():
+            v = int(arr.reshape(-1)[int(np.flatnonzero(bad.reshape(-1))[0])])
+            raise PlaintextRangeError(f"message {v} outside Z_p = [{lo}, {hi}) for p = {p}")
+
+    def _same(self, *cts: Ciphertext | Enc2Ciphertext) -> None:
+        for c in cts:
+            if c.params != self.params:
+                raise ParameterMismatchError(
+                    f"ciphertext of parameter set {c.params.name!r} used with {self.params.name!r}"
+                )
+
+    def _check_ct(self, c: Ciphertext) -> None:
+        self._same(c)
+        shp = self.ring.shape(c.data)
+        if not shp or shp[-1] != self.n1:
+            raise CiphertextShapeError(
+                f"Enc ciphertext rows must have N+1 = {self.n1} entries, got shape {shp}"
+            )
+
+    def _check_ct2(self, c: Enc2Ciphertext) -> None:
+        self._same(c)
+        shp = self.ring.shape(c.data)
+        if len(shp) < 2 or shp[-2:] != (self.params.rows, self.n1):
+            raise CiphertextShapeError(
+                f"Enc2 ciphertext must end in ({self.params.rows}, {self.n1}), got shape {shp}"
+            )
+
+    # -- key generation -------------------------------------------------------------------
+    def keygen(self, rng: CryptoRng | None = None) -> SecretKey:
+        """sk of length N from the parameter set's secret distribution."""
+        rng = rng or CryptoRng()
+        n = self.params.n
+        if self.params.secret == "uniform":
+            return SecretKey(self.params, self.ring.uniform((n,), rng), small=False)
+        if self.params.secret == "ternary":
+            return SecretKey(self.params, rng.ternary(n), small=True)
+        return SecretKey(
+            self.params, rng.discrete_gaussian(float(self.params.secret_sigma or 1), n), small=True
+        )
+
+    def secret_vector_ints(self, sk: SecretKey) -> list[int]:
+        """s = [1, skᵀ]ᵀ as Python ints in [0, q)."""
+        return [1, *sk.ints(self.ring)]
+
+    # -- Enc / Dec --------------------------------------------------------------------------
+    def _errors(self, count: int, rng: CryptoRng) -> I64:
+        if self.params.error == "uniform":
+            return rng.uniform_symmetric(int(self.params.error_bound or 0), count)
+        return rng.discrete_gaussian(float(self.params.sigma or 1), count)
+
+    def _enc_raw(self, sk: SecretKey, m: I64, rng: CryptoRng) -> Elems:
+        shape = m.shape
+        count = int(np.prod(shape, dtype=np.int64))
+        a = self.ring.uniform((*shape, self.params.n), rng)
+        e = self._errors(count, rng).reshape(shape)
+        ask = self.ring.dot(a, sk.data, sk.small)
+        lm = self.ring.mul_small(self.ring.from_signed(m), self.params.L)
+        b = self.ring.sub(self.ring.add(lm, self.ring.from_signed(e)), ask)
+        axis = -2 if self.ring.extra_dims else -1
+        return np.concatenate([np.expand_dims(b, axis), a], axis=axis)
+
+    def enc(self, sk: SecretKey, m: object, rng: CryptoRng | None = None) -> Ciphertext:
+        """Enc(m) = [(−A·sk + L·m + e) mod q, A] for every entry of m."""
+        msg = self._message(m)
+        return Ciphertext(self.params, self._enc_raw(sk, msg, rng or CryptoRng()))
+
+    def enc_zero_block(self, sk: SecretKey, count: int, rng: CryptoRng) -> Elems:
+        """O: ``count`` stacked encryptions of zero, shape (count, l·(N+1), N+1)."""
+        zeros = np.zeros((count, self.params.rows), dtype=np.int64)
+        return self._enc_raw(sk, zeros, rng)
+
+    def phase(self, sk: SecretKey, c: Ciphertext) -> Elems:
+        """(c·s) mod q = b + A·sk."""
+        self._check_ct(c)
+        if self.ring.extra_dims:
+            b, a = c.data[..., 0, :], c.data[..., 1:, :]
+        else:
+            b, a = c.data[..., 0], c.data[..., 1:]
+        return self.ring.add(b, self.ring.dot(a, sk.data, sk.small))
+
+    def dec(self, sk: SecretKey, c: Ciphertext) -> I64:
+        """Dec(c) = ⌈((c·s) mod q)/L⌋, in Z_p."""
+        m, _ = self.ring.round_div(self.phase(sk, c), self.params.L, self.params.p)
+        return m
+
+    def noise(self, sk: SecretKey, c: Ciphertext) -> I64:
+        """Exact noise e = ((c·s) mod q) − L·Dec(c): the agent-side diagnostic."""
+        _, e = self.ring.round_div(self.phase(sk, c), self.params.L, self.params.p)
+        return e
+
+    def dec_with_noise(self, sk: SecretKey, c: Ciphertext) -> tuple[I64, I64]:
+        """(Dec(c), noise) in one pass."""
+        return self.ring.round_div(self.phase(sk, c), self.params.L, self.params.p)
+
+    # -- homomorphic operations -------------------------------------------------------------
+    def add(self, c1: Ciphertext, c2: Ciphertext) -> Ciphertext:
+        """Enc(m1) + Enc(m2) mod q, decrypting to m1 + m2 while |m1 + m2| < p/2."""
+        self._check_ct(c1)
+        self._check_ct(c2)
+        if c1.data.shape != c2.data.shape:
+            raise CiphertextShapeError(f"cannot add shapes {c1.shape} and {c2.shape}")
+        return Ciphertext(self.params, self.ring.add(c1.data, c2.data))
+
+    def sub(self, c1: Ciphertext, c2: Ciphertext) -> Ciphertext:
+        """Enc(m1) − Enc(m2) mod q."""
+        self._check_ct(c1)
+        self._check_ct(c2)
+        if c1.data.shape != c2.data.shape:
+            raise CiphertextShapeError(f"cannot subtract shapes {c1.shape} and {c2.shape}")
+        return Ciphertext(self.params, self.ring.sub(c1.data, c2.data))
+
+    def gadget_rows(self, m: I64) -> Elems:
+        """m·R restricted to its non-zero entries: m·B^i for each digit i, shape (..., l)."""
+        return self.ring.mul_small(self._gadget, np.asarray(m, dtype=np.int64)[..., None])
+
+    def enc2(
+        self,
+        sk: SecretKey,
+        m: object,
+        rng: CryptoRng | None = None,
+        pool: ZeroPool | None = None,
+    ) -> Enc2Ciphertext:
+        """Enc2(m) = m·R + O; with a pool, O comes from precomputed encryptions of zero."""
+        msg = self._message(m)
+        shape = msg.shape
+        count = int(np.prod(shape, dtype=np.int64))
+        if pool is not None:
+            o = pool.take(count)
+        else:
+            o = self.enc_zero_block(sk, count, rng or CryptoRng())
+        o = o.reshape((count, self.params.rows, self.n1, *o.shape[3:]))
+        return Enc2Ciphertext(self.params, self._add_mr(o, msg.reshape(count)).reshape(
+            (*shape, self.params.rows, self.n1, *o.shape[3:])
+        ))
+
+    def _add_mr(self, o: Elems, m: I64) -> Elems:
+        """O + m·R in place on a (count, rows, N+1) block."""
+        mg = self.gadget_rows(m)  # (count, l)
+        rows, cols, digit = self._r_rows, self._r_cols, self._r_digit
+        cur = o[:, rows, cols]
+        o[:, rows, cols] = self.ring.add(cur, mg[:, digit])
+        return o
+
+    def digits(self, c: Ciphertext) -> I64:
+        """D(c): digit vectors of length l·(N+1) in the row order of R."""
+        self._check_ct(c)
+        d = self.ring.digits(
+            c.data, self.params.base, self.l, balanced=self.params.digits == "balanced"
+        )  # (..., N+1, l)
+        d = np.swapaxes(d, -1, -2)  # (..., l, N+1)
+        return np.ascontiguousarray(d).reshape((*d.shape[:-2], self.params.rows))
+
+    def mult(self, m1: Enc2Ciphertext, c2: Ciphertext) -> Ciphertext:
+        """×_C: D(c2)·Enc2(m1) mod q, decrypting to m1·m2 while |m1·m2| < p/2."""
+        self._check_ct2(m1)
+        self._check_ct(c2)
+        if m1.shape != c2.shape:
+            raise CiphertextShapeError(
+                f"×_C needs matching message shapes, got Enc2 {m1.shape} and Enc {c2.shape}"
+            )
+        d = self.digits(c2)
+        mat = m1.float_view if isinstance(self.ring, LimbRing) else m1.data
+        return Ciphertext(self.params, self.ring.combine(d, mat))
+
+    # -- serialisation helpers -----------------------------------------------------------
+    def ciphertext_from_ints(self, values: object) -> Ciphertext:
+        """A ciphertext from Python ints (vectors, tests); entries reduced mod q."""
+        return Ciphertext(self.params, self.ring.from_ints(values))
+
+    def enc2_from_ints(self, values: object) -> Enc2Ciphertext:
+        """An Enc2 ciphertext from Python ints (vectors, tests)."""
+        return Enc2Ciphertext(self.params, self.ring.from_ints(values))
+
+    def to_ints(self, c: Ciphertext | Enc2Ciphertext) -> npt.NDArray[np.object_]:
+        """Entries as Python ints in [0, q)."""
+        return self.ring.to_ints(c.data)

@@ -1,0 +1,109 @@
+"""Offline/online split: encryptions of zero precomputed in the background.
+
+An online Enc2 then costs one copy plus l·(N+1) modular additions of m·B^i (the non-zero
+entries of m·R), instead of drawing l·(N+1)·N fresh uniform entries and an A·sk product.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import deque
+
+import numpy as np
+
+from protocol.crypto.lwe import Context, SecretKey
+from protocol.crypto.ring import Elems
+from protocol.crypto.rng import CryptoRng
+
+
+class ZeroPool:
+    """A bounded pool of Enc(0_{l(N+1)}) blocks, refilled by a daemon thread.
+
+    >>> ctx = Context.for_preset("paper")
+    >>> rng = CryptoRng.from_seed(3)
+    >>> sk = ctx.keygen(rng)
+    >>> with ZeroPool(ctx, sk, capacity=4, rng=rng.spawn("pool")) as pool:
+    ...     _ = pool.wait_filled(4, timeout=30.0)
+    ...     ctx.dec(sk, ctx.mult(ctx.enc2(sk, [7], pool=pool), ctx.enc(sk, [6], rng))).tolist()
+    [42]
+    """
+
+    def __init__(
+        self,
+        ctx: Context,
+        sk: SecretKey,
+        capacity: int = 64,
+        rng: CryptoRng | None = None,
+        batch: int = 4,
+        start: bool = True,
+    ) -> None:
+        self.ctx = ctx
+        self._sk = sk
+        self.capacity = capacity
+        self._rng = rng or CryptoRng()
+        # The filler thread owns _rng; on-the-spot misses draw from their own stream.
+        self._miss_rng = self._rng.spawn("miss")
+        self._batch = max(1, batch)
+        self._items: deque[Elems] = deque()
+        self._cond = threading.Condition()
+        self._stop = threading.Event()
+        self.misses = 0
+        self._thread: threading.Thread | None = None
+        if start:
+            self.start()
+
+    def start(self) -> None:
+        """Start the background filler."""
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._fill, name="zero-pool", daemon=True)
+            self._thread.start()
+
+    def _fill(self) -> None:
+        while not self._stop.is_set():
+            with self._cond:
+                while len(self._items) >= self.capacity and not self._stop.is_set():
+                    self._cond.wait(0.5)
+                want = min(self._batch, self.capacity - len(self._items))
+            if self._stop.is_set():
+                return
+            block = self.ctx.enc_zero_block(self._sk, want, self._rng)
+            with self._cond:
+                self._items.extend(block[i] for i in range(want))
+                self._cond.notify_all()
+
+    def __len__(self) -> int:
+        with self._cond:
+            return len(self._items)
+
+    def wait_filled(self, count: int, timeout: float) -> bool:
+        """Block until at least ``count`` blocks are ready or ``timeout`` seconds pass."""
+        with self._cond:
+            return self._cond.wait_for(lambda: len(self._items) >= count, timeout)
+
+    def take(self, count: int) -> Elems:
+        """``count`` blocks, stacked; computed on the spot (and counted) when the pool is dry."""
+        out: list[Elems] = []
+        with self._cond:
+            while self._items and len(out) < count:
+                out.append(self._items.popleft())
+            self._cond.notify_all()
+        missing = count - len(out)
+        if missing:
+            self.misses += missing
+            fresh = self.ctx.enc_zero_block(self._sk, missing, self._miss_rng)
+            out.extend(fresh[i] for i in range(missing))
+        return np.stack(out)
+
+    def close(self) -> None:
+        """Stop the filler thread."""
+        self._stop.set()
+        with self._cond:
+            self._cond.notify_all()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+
+    def __enter__(self) -> ZeroPool:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
