@@ -122,10 +122,11 @@ class FormationGraph:
     Raises GraphError for out-of-range indices, duplicate (or anti-parallel) edges, coincident
     ends and target shapes that are not infinitesimally rigid (rank R < 2n − 3).
 
-    >>> FormationGraph(3, (Edge(0, 1), Edge(1, 2)), ((0, 0), (1, 0), (0, 1)))
-    Traceback (most recent call last):
-    ...
-    protocol.control.graphs.GraphError: target shape is not infinitesimally rigid: rigidity matrix rank 2 < 2n-3 = 3 (n = 3 agents, 2 edges)
+    >>> try:
+    ...     FormationGraph(3, (Edge(0, 1), Edge(1, 2)), ((0, 0), (1, 0), (0, 1)))
+    ... except GraphError as exc:
+    ...     print(exc)
+    target shape is not infinitesimally rigid: rank R = 2 < 2n-3 = 3 (n = 3, |E| = 2)
     """
 
     n_agents: int
@@ -177,8 +178,8 @@ class FormationGraph:
         needed = 2 * n - 3
         if rank < needed:
             raise GraphError(
-                "target shape is not infinitesimally rigid: rigidity matrix rank"
-                f" {rank} < 2n-3 = {needed} (n = {n} agents, {len(edges)} edges)"
+                f"target shape is not infinitesimally rigid: rank R = {rank} < 2n-3 = {needed}"
+                f" (n = {n}, |E| = {len(edges)})"
             )
 
     @property
@@ -215,6 +216,11 @@ class FormationGraph:
     def rigidity(self) -> npt.NDArray[np.float64]:
         """Rigidity matrix of the target shape."""
         return _readonly(rigidity_matrix(self.edges, self.positions))
+
+    @property
+    def head_counts(self) -> tuple[int, ...]:
+        """How many edges each agent heads (> 2 makes μ̂ = μ a non-isolated equilibrium)."""
+        return tuple(sum(e.head == i for e in self.edges) for i in range(self.n_agents))
 
     @property
     def edge_labels(self) -> tuple[str, ...]:
@@ -320,8 +326,9 @@ def _random_rigid(n: int, seed: int) -> FormationGraph:
             if sin_angle < MIN_SIN_ANGLE:
                 continue
             pts.append(c)
-            for old in (a, b):
-                edges.append(Edge(new, old) if rng.random() < 0.5 else Edge(old, new))
+            # The new agent heads both of its edges, so no agent heads more than two edges:
+            # otherwise B^-·D_z has a kernel and μ̂ = μ is not an isolated equilibrium.
+            edges.extend((Edge(a, new), Edge(b, new)))
             break
         else:  # pragma: no cover - the sampling box always has room for 2 more neighbours
             raise GraphError(f"could not place agent {new + 1} of rigid:{n} (seed {seed})")

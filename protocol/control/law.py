@@ -45,6 +45,7 @@ __all__ = [
     "ControlGains",
     "EdgeTerms",
     "GainsError",
+    "PlainAgentController",
     "compensation_term",
     "edge_vector",
     "estimator_step",
@@ -263,9 +264,7 @@ class AgentLaw:
     def distance_errors(self, measurement: AgentMeasurement) -> dict[int, float]:
         """e_k^(i) = ‖z_k‖ − d_k^(i) for each incident edge."""
         self._check(measurement)
-        return {
-            e.edge: _unit(self.z(measurement, e))[1] - e.desired_distance for e in self.edges
-        }
+        return {e.edge: _unit(self.z(measurement, e))[1] - e.desired_distance for e in self.edges}
 
     def edge_terms(
         self, measurement: AgentMeasurement, mu_hat: Mapping[int, float]
@@ -295,7 +294,9 @@ class AgentLaw:
     ) -> dict[int, float]:
         """ξ(t+1) for each estimating edge from e^tail(t) and ξ(t)."""
         errors = self.distance_errors(measurement)
-        return {k: estimator_step(float(xi[k]), errors[k], self.gains) for k in self.estimating_edges}
+        return {
+            k: estimator_step(float(xi[k]), errors[k], self.gains) for k in self.estimating_edges
+        }
 
     def _check(self, measurement: AgentMeasurement) -> None:
         """A law must only ever be fed its own agent's measurement."""
@@ -304,6 +305,32 @@ class AgentLaw:
                 f"agent {self.agent + 1}'s law was given agent {measurement.agent + 1}'s"
                 " measurement"
             )
+
+
+class PlainAgentController:
+    """Agent i's plaintext controller: its own law and its own estimator states ξ_k."""
+
+    def __init__(self, law: AgentLaw, *, estimator: bool = True) -> None:
+        """Start with ξ(0) = 0 on every edge this agent estimates."""
+        self.law = law
+        self.estimator = estimator
+        self._xi: dict[int, float] = dict.fromkeys(law.estimating_edges, 0.0)
+
+    @property
+    def agent(self) -> int:
+        """0-based agent index."""
+        return self.law.agent
+
+    def mu_hat(self) -> dict[int, float]:
+        """μ̂_k = ξ_k on this agent's estimating edges (0 with the estimator off)."""
+        return dict(self._xi)
+
+    def step(self, measurement: AgentMeasurement) -> npt.NDArray[np.float64]:
+        """u_i(t) from μ̂(t), then advance ξ to t + 1."""
+        u = self.law.command(measurement, self._xi)
+        if self.estimator:
+            self._xi = self.law.estimator_update(measurement, self._xi)
+        return u
 
 
 def _stacked_z(graph: FormationGraph, p: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:

@@ -237,7 +237,11 @@ def _perturbed_target(graph: FormationGraph, amplitude: float, seed: int) -> npt
 
 
 def paper_scenario(
-    *, seed: int = 0, steps: int = PAPER_STEPS, estimator: bool = True, gains: ControlGains | None = None
+    *,
+    seed: int = 0,
+    steps: int = PAPER_STEPS,
+    estimator: bool = True,
+    gains: ControlGains | None = None,
 ) -> Scenario:
     """The paper's run: triangle, d* = 0.8, Ts = 0.1, 300 steps, agent 1 carries μ = 0.1."""
     return build_scenario(
@@ -256,7 +260,7 @@ def build_scenario(
     initial_positions: npt.ArrayLike | None = None,
     perturbation: float = DEFAULT_PERTURBATION,
 ) -> Scenario:
-    """Scenario on a graph (or preset name); the triangle defaults to the paper's mismatch and start.
+    """Scenario on a graph or preset name; the triangle defaults to the paper's mismatch and start.
 
     ``mismatches=None`` means the paper's mismatch on the triangle and none elsewhere; pass
     ``()`` (or e.g. ``["1-2=0"]``) for a mismatch-free triangle. Without ``initial_positions``

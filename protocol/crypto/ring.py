@@ -274,7 +274,7 @@ class LimbRing(Ring):
             return self._mask_pow2(x)
         neg = x[..., -1] < 0
         if neg.any():
-            x = self._normalize(x + neg[..., None] * self._pad(self.q_limbs[None], x.shape[-1]))
+            x = self._normalize(x + neg[..., None] * self._pad(self.q_limbs, x.shape[-1]))
         d = self._normalize(x - self._pad(self.q_limbs, x.shape[-1]))
         ge = d[..., -1] >= 0  # no borrow out of the top: x >= q
         x = np.where(ge[..., None], d, x)

@@ -1,0 +1,355 @@
+"""The agent's side of the encrypted law: it holds the key and every scale factor.
+
+One step: measure → quantize → Enc / Enc2 → (edge evaluates) → decrypt → rescale → sum over
+its edges → u_i. The agent also watches the noise of its estimator state (``evolve`` mode)
+and, because it knows every integer it encrypted, checks each decryption against the exact
+integer product (a diagnostic that costs no extra ciphertext work).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Final, Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from edge_server.evaluate import evaluate_step
+from protocol.control.dataflow import EdgeInput, EdgeOutput, EstimatorInput, EvalKeys
+from protocol.control.encoding import Encoding
+from protocol.control.law import AgentLaw, AgentMeasurement
+from protocol.control.quantizers import QuantizerError, quantize_log, quantize_uniform
+from protocol.crypto.lwe import Ciphertext, Context
+from protocol.crypto.params import ParamSet, get_preset
+from protocol.crypto.pool import ZeroPool
+from protocol.crypto.rng import CryptoRng
+
+log = logging.getLogger("heform.agent")
+
+StateMode = Literal["evolve", "refresh"]
+#: warn when the estimator state has used this fraction of its noise budget L/2
+NOISE_WARN_FRACTION: Final = 1 / 16
+
+
+class NoiseBudgetWarning(UserWarning):
+    """The estimator state's noise approaches L/2 (evolve mode): refresh or re-key soon."""
+
+
+@dataclass
+class _EdgePrivate:
+    """What the agent remembers about one edge of the step in flight (never sent)."""
+
+    edge: int
+    label: str
+    sign: int
+    scale_grad: npt.NDArray[np.float64]  # S_c1·S_z·S_z̃·S_e per component
+    scale_comp: npt.NDArray[np.float64] | None
+    expect_grad: list[int]
+    expect_comp: list[int] | None
+    expect_xi: int | None
+
+
+@dataclass
+class StepPrivate:
+    """The agent-private half of a step: scale factors and expected integers."""
+
+    edges: list[_EdgePrivate] = field(default_factory=list)
+
+
+@dataclass
+class NoiseWatch:
+    """Measured noise of the estimator state and the predicted first wrong decryption."""
+
+    budget: int
+    history: list[tuple[int, int]] = field(default_factory=list)
+    warned_at: int | None = None
+
+    def record(self, step: int, noise_abs: int) -> None:
+        """Remember |noise| of the state at ``step``; warn once when the budget runs low."""
+        self.history.append((step, noise_abs))
+        predicted = self.predicted_failure_step()
+        low = noise_abs >= NOISE_WARN_FRACTION * self.budget
+        soon = predicted is not None and predicted - step <= max(10, step // 4)
+        if self.warned_at is None and (low or soon):
+            self.warned_at = step
+            log.warning(
+                "estimator state noise %d of budget %d at step %d; predicted first wrong "
+                "decryption at step %s — use --mode refresh for an unbounded horizon",
+                noise_abs,
+                self.budget,
+                step,
+                predicted,
+            )
+
+    def growth_per_step(self) -> float:
+        """Worst observed growth rate of |noise| (max over the record of |e_t|/t)."""
+        rates = [n / s for s, n in self.history if s > 0]
+        return max(rates) if rates else 0.0
+
+    def predicted_failure_step(self) -> int | None:
+        """Step at which linear extrapolation of the worst observed rate reaches L/2."""
+        rate = self.growth_per_step()
+        if rate <= 0:
+            return None
+        return int(self.budget / rate)
+
+
+class EncryptedAgent:
+    """Agent i's key, evaluation keys, estimator ciphertexts and quantizers."""
+
+    def __init__(
+        self,
+        law: AgentLaw,
+        params: ParamSet,
+        *,
+        encoding: Encoding | None = None,
+        mode: StateMode = "evolve",
+        rng: CryptoRng | None = None,
+        estimator: bool = True,
+        pool_capacity: int = 0,
+        verify: bool = True,
+    ) -> None:
+        self.law = law
+        self.params = params
+        self.encoding = encoding or Encoding()
+        self.encoding.check(params, law.gains)
+        if mode not in ("evolve", "refresh"):
+            raise ValueError(f"mode must be 'evolve' or 'refresh', got {mode!r}")
+        self.mode: StateMode = mode
+        self.estimator = estimator
+        self.verify = verify
+        self.ctx = Context(params)
+        self._rng = rng or CryptoRng()
+        self._sk = self.ctx.keygen(self._rng)
+        self.pool: ZeroPool | None = None
+        if pool_capacity > 0:
+            self.pool = ZeroPool(
+                self.ctx, self._sk, capacity=pool_capacity, rng=self._rng.spawn("pool")
+            )
+        gains, enc = law.gains, self.encoding
+        c1_bar, self._s_c1 = quantize_log(np.array([gains.c1]), enc.sp_gain)
+        c2_bar, self._s_c2 = quantize_log(np.array([gains.c2]), enc.sp_gain)
+        self._c1_bar, self._c2_bar = int(c1_bar[0]), int(c2_bar[0])
+        self._gain_bar = enc.gain_bar(gains)
+        self.eval_keys = EvalKeys(
+            c1=self.ctx.enc2(self._sk, self._c1_bar, self._rng),
+            c2=self.ctx.enc2(self._sk, self._c2_bar, self._rng),
+            one=self.ctx.enc2(self._sk, 1, self._rng),
+            gain=self.ctx.enc2(self._sk, self._gain_bar, self._rng),
+        )
+        # ξ̄̄(0) = 0 on every estimating edge; the state lives only as a ciphertext.
+        self._xi_ct: dict[int, Ciphertext] = {
+            k: self.ctx.enc(self._sk, 0, self._rng) for k in law.estimating_edges
+        }
+        self._xi_int: dict[int, int] = dict.fromkeys(law.estimating_edges, 0)
+        self._mu_hat: dict[int, float] = dict.fromkeys(law.estimating_edges, 0.0)
+        self.noise_watch = NoiseWatch(budget=params.L // 2)
+        self.decrypt_errors = 0
+        self.noise_bits_used_max = 0.0
+        self.steps = 0
+
+    def __repr__(self) -> str:
+        return f"EncryptedAgent(agent={self.law.agent + 1}, params={self.params.name!r})"
+
+    @property
+    def agent(self) -> int:
+        """0-based agent index."""
+        return self.law.agent
+
+    def mu_hat(self) -> dict[int, float]:
+        """μ̂_k = s1·s2·ξ̄̄_k from the last decryption."""
+        return dict(self._mu_hat)
+
+    def _enc2(self, m: object):  # noqa: ANN202 - Enc2Ciphertext
+        return self.ctx.enc2(self._sk, m, self._rng, pool=self.pool)
+
+    def prepare(self, measurement: AgentMeasurement) -> tuple[list[EdgeInput], StepPrivate]:
+        """Quantize and encrypt this step's inputs; keep the scale factors private."""
+        enc = self.encoding
+        inputs: list[EdgeInput] = []
+        private = StepPrivate()
+        errors = self.law.distance_errors(measurement)
+        for e in self.law.edges:
+            z = self.law.z(measurement, e)
+            norm = math.hypot(float(z[0]), float(z[1]))
+            z_bar, s_z = quantize_log(z, enc.sp_z)
+            zi_bar, s_zi = quantize_log(np.array([1.0 / norm]), enc.sp_zinv)
+            e_bar, s_e = quantize_log(np.array([errors[e.edge]]), enc.sp_e)
+            zi, ei = int(zi_bar[0]), int(e_bar[0])
+            scale_grad = self._s_c1[0] * s_z * s_zi[0] * s_e[0]
+            est_in: EstimatorInput | None = None
+            scale_comp = expect_comp = expect_xi = None
+            if e.estimating and self.estimator:
+                mu_hat = self._mu_hat[e.edge]
+                if abs(mu_hat) > enc.mu_max:
+                    raise QuantizerError(
+                        f"μ̂ = {mu_hat:.4g} on edge {e.label} exceeds the encoding bound "
+                        f"mu_max = {enc.mu_max}"
+                    )
+                y = errors[e.edge] - mu_hat
+                y_clip = float(np.clip(y, -enc.y_max, enc.y_max))
+                y_bar = int(quantize_uniform(np.array([y_clip]), 1.0 / enc.s2)[0])
+                mu_bar = int(quantize_uniform(np.array([mu_hat]), 1.0 / enc.s_mu)[0])
+                xi_ct = (
+                    self._xi_ct[e.edge]
+                    if self.mode == "evolve"
+                    else self.ctx.enc(self._sk, self._xi_int[e.edge], self._rng)
+                )
+                est_in = EstimatorInput(
+                    y=self.ctx.enc(self._sk, y_bar, self._rng),
+                    mu=self.ctx.enc(self._sk, mu_bar, self._rng),
+                    xi=xi_ct,
+                )
+                scale_comp = self._s_c2[0] * s_z * s_zi[0] / enc.s_mu
+                expect_comp = [self._c2_bar * int(zc) * zi * mu_bar for zc in z_bar]
+                expect_xi = self._xi_int[e.edge] + self._gain_bar * y_bar
+            inputs.append(
+                EdgeInput(
+                    edge=e.label,
+                    z=self._enc2(z_bar),
+                    z_inv=self._enc2(zi),
+                    e=self.ctx.enc(self._sk, ei, self._rng),
+                    estimator=est_in,
+                )
+            )
+            private.edges.append(
+                _EdgePrivate(
+                    edge=e.edge,
+                    label=e.label,
+                    sign=e.sign,
+                    scale_grad=np.asarray(scale_grad, dtype=float),
+                    scale_comp=None if scale_comp is None else np.asarray(scale_comp, dtype=float),
+                    expect_grad=[self._c1_bar * int(zc) * zi * ei for zc in z_bar],
+                    expect_comp=expect_comp,
+                    expect_xi=expect_xi,
+                )
+            )
+        return inputs, private
+
+    def finish(self, outputs: Sequence[EdgeOutput], private: StepPrivate) -> npt.NDArray[np.float64]:
+        """Decrypt, rescale and sum: u_i = −Σ b_ik g_k + Σ_tail h_k; advance μ̂."""
+        by_label: Mapping[str, EdgeOutput] = {o.edge: o for o in outputs}
+        u = np.zeros(2)
+        for pe in private.edges:
+            out = by_label.get(pe.label)
+            if out is None:
+                raise ValueError(f"edge result for {pe.label} missing")
+            g_int, g_noise = self.ctx.dec_with_noise(self._sk, out.gradient)
+            self._note(g_int.tolist(), pe.expect_grad, g_noise)
+            u -= pe.sign * g_int.astype(float) / pe.scale_grad
+            if pe.expect_comp is not None and pe.scale_comp is not None:
+                if out.compensation is None or out.xi_next is None:
+                    raise ValueError(f"estimator results for {pe.label} missing")
+                h_int, h_noise = self.ctx.dec_with_noise(self._sk, out.compensation)
+                self._note(h_int.tolist(), pe.expect_comp, h_noise)
+                u += h_int.astype(float) / pe.scale_comp
+                xi_int, xi_noise = self.ctx.dec_with_noise(self._sk, out.xi_next)
+                xi_val = int(xi_int.reshape(-1)[0])
+                self._note([xi_val], [pe.expect_xi], xi_noise)
+                self._xi_int[pe.edge] = xi_val
+                self._xi_ct[pe.edge] = out.xi_next
+                self._mu_hat[pe.edge] = self.encoding.s1 * self.encoding.s2 * xi_val
+                if self.mode == "evolve":
+                    self.noise_watch.record(self.steps + 1, int(np.abs(xi_noise).max()))
+        self.steps += 1
+        return u
+
+    def _note(self, got: list[int], expected: Sequence[int | None], noise: npt.NDArray) -> None:
+        bits = math.log2(float(np.abs(noise).max()) + 1.0)
+        self.noise_bits_used_max = max(self.noise_bits_used_max, bits)
+        if self.verify and list(got) != list(expected):
+            self.decrypt_errors += 1
+            log.error("decryption mismatch: got %s, expected %s", got, expected)
+
+    def close(self) -> None:
+        """Stop the zero pool, if any."""
+        if self.pool is not None:
+            self.pool.close()
+
+
+Evaluator = Callable[[Context, EvalKeys, Sequence[EdgeInput]], list[EdgeOutput]]
+
+
+class EncryptedController:
+    """In-process encrypted formation: one EncryptedAgent per agent, the edge as a function call.
+
+    Implements sim.runner.FormationController.
+    """
+
+    name = "encrypted"
+
+    def __init__(
+        self,
+        scenario: object,
+        preset: str | ParamSet = "paper",
+        mode: StateMode = "evolve",
+        seed: int | None = None,
+        *,
+        encoding: Encoding | None = None,
+        evaluator: Evaluator = evaluate_step,
+    ) -> None:
+        params = get_preset(preset) if isinstance(preset, str) else preset
+        log.warning("parameter set %s: %s", params.name, params.security_note)
+        root = CryptoRng.from_seed(seed) if seed is not None else CryptoRng()
+        graph = scenario.graph  # type: ignore[attr-defined]
+        self.scenario = scenario
+        self.params = params
+        self.evaluator = evaluator
+        self.agents = [
+            EncryptedAgent(
+                scenario.agent_law(i),  # type: ignore[attr-defined]
+                params,
+                encoding=encoding,
+                mode=mode,
+                rng=root.spawn(f"agent-{i}"),
+                estimator=scenario.estimator,  # type: ignore[attr-defined]
+            )
+            for i in range(graph.n_agents)
+        ]
+        self.eval_seconds = 0.0
+
+    def step(self, t: int, measurements: Sequence[AgentMeasurement]) -> list[npt.NDArray]:
+        """u_i(t) per agent through the full encrypted round trip."""
+        import time
+
+        out = []
+        for agent, m in zip(self.agents, measurements, strict=True):
+            inputs, private = agent.prepare(m)
+            t0 = time.perf_counter()
+            results = self.evaluator(agent.ctx, agent.eval_keys, inputs)
+            self.eval_seconds += time.perf_counter() - t0
+            out.append(agent.finish(results, private))
+        return out
+
+    def mu_hat(self) -> dict[int, float]:
+        """μ̂ of every edge from its estimating agent's decryption."""
+        out: dict[int, float] = {}
+        for a in self.agents:
+            out.update(a.mu_hat())
+        return dict(sorted(out.items()))
+
+    def metrics(self) -> dict[str, float | int | None]:
+        """Noise and decryption diagnostics over all agents."""
+        watches = [a.noise_watch for a in self.agents if a.noise_watch.history]
+        predicted = [w.predicted_failure_step() for w in watches]
+        predicted = [p for p in predicted if p is not None]
+        return {
+            "noise_bits_used_max": max(a.noise_bits_used_max for a in self.agents),
+            "noise_bits_budget": math.log2(self.params.L / 2),
+            "decrypt_errors": sum(a.decrypt_errors for a in self.agents),
+            "noise_growth_per_step": max((w.growth_per_step() for w in watches), default=0.0),
+            "predicted_first_wrong_decryption_step": min(predicted) if predicted else None,
+            "noise_warning_step": min(
+                (w.warned_at for w in watches if w.warned_at is not None), default=None
+            ),
+            "preset": self.params.name,
+            "security_bits": round(self.params.security.bits, 1),
+        }
+
+    def close(self) -> None:
+        """Release agents' pools."""
+        for a in self.agents:
+            a.close()

@@ -1,0 +1,170 @@
+"""How the control law becomes integers: significant figures, scale factors, and their budget.
+
+Both ends agree on *what* is encrypted (this module); only the agent knows the scale factors.
+
+Per edge k of agent i the edge server evaluates, on ciphertexts,
+
+* the gradient term   c̄1 · z̄_x,y · z̃̄ · ē      (c1 · z · ‖z‖⁻¹ · e),
+* the compensation    c̄2 · z̄_x,y · z̃̄ · μ̄      (c2 · z · ‖z‖⁻¹ · μ̂, estimating edges),
+* the estimator       ξ̄̄(t+1) = 1 ·ξ̄̄(t) + Ḡ · ȳ(t),  Ḡ = ⌈Ts·κ/s1⌋,  ȳ = ⌈(e^tail − μ̂)/s2⌋,
+
+with z̄, z̃̄, ē, c̄1, c̄2 from the scaled logarithmic quantizer (sp significant figures each) and μ̄,
+ȳ from uniform quantizers (fixed scales), as the paper's dataflow prescribes. The innermost
+operand of each chain is an Enc ciphertext; every other factor is an Enc2 multiplier. Noise
+grows with the multipliers' magnitudes only, so the chain is ordered (ē or μ̄) ×_C z̃̄ ×_C z̄ ×_C c̄.
+
+>>> enc = Encoding()
+>>> enc.gradient_product_bound, enc.multiplier_bounds
+(100000000000, (1000, 10000, 10))
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Final
+
+from protocol.control.law import ControlGains
+from protocol.control.quantizers import PlaintextOverflowError, paper_plaintext_bound
+from protocol.crypto.errors import NoiseBudgetError
+from protocol.crypto.params import ParamSet
+
+#: significant figures of the log-quantized factors (defaults)
+SP_GAIN: Final = 1
+SP_Z: Final = 4
+SP_ZINV: Final = 3
+SP_E: Final = 3
+
+
+@dataclass(frozen=True)
+class Encoding:
+    """Quantizer settings of the encrypted law (agent-private scales follow from them).
+
+    ``s1``/``s2`` are the paper's estimator scales: μ̂ = s1·s2·ξ̄̄; ``s_mu`` quantizes μ̂ for the
+    compensation term; ``mu_max`` and ``y_max`` bound |μ̂| and |e^tail − μ̂| so that every product
+    provably stays inside Z_p.
+    """
+
+    sp_gain: int = SP_GAIN
+    sp_z: int = SP_Z
+    sp_zinv: int = SP_ZINV
+    sp_e: int = SP_E
+    s1: float = 1e-3
+    s2: float = 1e-6
+    s_mu: float = 1e-4
+    mu_max: float = 1.0
+    y_max: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("sp_gain", "sp_z", "sp_zinv", "sp_e"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or not 1 <= v <= 9:
+                raise ValueError(f"{name} must be an integer in [1, 9], got {v!r}")
+        for name in ("s1", "s2", "s_mu", "mu_max", "y_max"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive finite number, got {v!r}")
+
+    # -- magnitudes ------------------------------------------------------------------------
+    @property
+    def multiplier_bounds(self) -> tuple[int, int, int]:
+        """Plaintext bounds of the Enc2 multipliers of the deepest chain, innermost first."""
+        return (10**self.sp_zinv, 10**self.sp_z, 10**self.sp_gain)
+
+    @property
+    def mu_bar_max(self) -> int:
+        """|μ̄| bound: ⌈mu_max/s_mu⌋."""
+        return math.floor(self.mu_max / self.s_mu + 0.5)
+
+    @property
+    def y_bar_max(self) -> int:
+        """|ȳ| bound: ⌈y_max/s2⌋."""
+        return math.floor(self.y_max / self.s2 + 0.5)
+
+    def gain_bar(self, gains: ControlGains) -> int:
+        """Ḡ = ⌈Ts·κ/s1⌋, the integer estimator gain."""
+        return math.floor(gains.ts * gains.kappa / self.s1 + 0.5)
+
+    def xi_bar_max(self) -> int:
+        """|ξ̄̄| bound: mu_max/(s1·s2)."""
+        return math.ceil(self.mu_max / (self.s1 * self.s2))
+
+    @property
+    def gradient_product_bound(self) -> int:
+        """max |c̄1·z̄·z̃̄·ē|."""
+        return 10 ** (self.sp_gain + self.sp_z + self.sp_zinv + self.sp_e)
+
+    @property
+    def compensation_product_bound(self) -> int:
+        """max |c̄2·z̄·z̃̄·μ̄|."""
+        return 10 ** (self.sp_gain + self.sp_z + self.sp_zinv) * self.mu_bar_max
+
+    def estimator_bound(self, gains: ControlGains) -> int:
+        """max |ξ̄̄ + Ḡ·ȳ|."""
+        return self.xi_bar_max() + self.gain_bar(gains) * self.y_bar_max
+
+    def paper_bound(self) -> int:
+        """The paper's conservative p-bound Π 10^(2 sp_i) + 2 Σ 10^(sp_j) for the gradient chain."""
+        return paper_plaintext_bound([self.sp_gain, self.sp_z, self.sp_zinv, self.sp_e], [])
+
+    # -- checks ------------------------------------------------------------------------------
+    def check(self, params: ParamSet, gains: ControlGains) -> None:
+        """Refuse, before a run, an encoding whose products could leave Z_p or exceed L/2."""
+        half_p = params.p // 2
+        g = self.gain_bar(gains)
+        if g < 1:
+            raise PlaintextOverflowError(
+                f"⌈Ts·κ/s1⌋ = ⌈{gains.ts * gains.kappa / self.s1:.3g}⌋ = 0: choose a smaller s1"
+            )
+        for what, bound in (
+            ("gradient product c̄1·z̄·z̃̄·ē", self.gradient_product_bound),
+            ("compensation product c̄2·z̄·z̃̄·μ̄", self.compensation_product_bound),
+            ("estimator state ξ̄̄ + Ḡ·ȳ", self.estimator_bound(gains)),
+        ):
+            if bound >= half_p:
+                raise PlaintextOverflowError(
+                    f"{what} can reach {bound}, not below p/2 = {half_p} (p = {params.p}) for "
+                    f"parameter set {params.name!r}: lower the significant figures or use a "
+                    "larger p"
+                )
+        worst = self.chain_noise_worst(params)
+        if 2 * worst >= params.L:
+            raise NoiseBudgetError(
+                f"worst-case noise of the control law's deepest chain is {worst}, not below "
+                f"L/2 = {params.L // 2} for parameter set {params.name!r} (N = {params.n})"
+            )
+
+    def chain_noise_worst(self, params: ParamSet) -> int:
+        """Worst-case noise after Enc ×_C z̃̄ ×_C z̄ ×_C c̄ (the deepest chain)."""
+        return chain_noise_worst(params, self.multiplier_bounds)
+
+    def per_step_state_noise_worst(self, params: ParamSet, gains: ControlGains) -> int:
+        """Worst-case noise one evolve step adds to ξ: Enc2(1)×ξ and Enc2(Ḡ)×Enc(ȳ), summed."""
+        fresh_digit = params.rows * params.digit_max * params.error_max
+        return fresh_digit + self.gain_bar(gains) * params.error_max + fresh_digit
+
+
+def chain_noise_worst(params: ParamSet, multiplier_bounds: tuple[int, ...]) -> int:
+    """|e| bound of a fresh Enc multiplied by Enc2's with the given plaintext bounds in turn.
+
+    One ×_C maps noise e to m·e + D(c)·e_O, |D(c)·e_O| <= rows·digit_max·error_max.
+    """
+    e = params.error_max
+    digit_noise = params.rows * params.digit_max * params.error_max
+    for m in multiplier_bounds:
+        e = m * e + digit_noise
+    return e
+
+
+def derive_paper_L(n: int, multiplier_bounds: tuple[int, ...] = (10**SP_ZINV, 10**SP_Z, 10**SP_GAIN)) -> int:
+    """Smallest power of ten L with the deepest chain's worst-case noise < L/2 (paper scheme)."""
+    from protocol.crypto.params import ParamSet as _PS
+
+    lscale = 10
+    while True:
+        ps = _PS(
+            name="derive", n=n, p=10**13, L=lscale, base=10, error="uniform", error_bound=100
+        ) if lscale > 200 else None
+        if ps is not None and 2 * chain_noise_worst(ps, multiplier_bounds) < lscale:
+            return lscale
+        lscale *= 10
