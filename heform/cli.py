@@ -18,6 +18,13 @@ COMMANDS: Final[dict[str, str]] = {
     "vectors": "heform.commands.vectors",
     "bench": "heform.commands.bench",
     "simulate": "heform.commands.simulate",
+    "router": "heform.commands.router",
+    "edge": "heform.commands.edge",
+    "agent": "heform.commands.agent",
+    "sim": "heform.commands.sim",
+    "up": "heform.commands.up",
+    "conformance": "heform.commands.conformance",
+    "reproduce": "heform.commands.reproduce",
 }
 
 
@@ -29,7 +36,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name, module_name in COMMANDS.items():
-        module = importlib.import_module(module_name)
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as exc:
+            if exc.name != module_name:
+                raise
+            continue  # a sub-command not built yet
+
         sub_parser = sub.add_parser(name, help=module.HELP, description=module.HELP)
         module.add_arguments(sub_parser)
         sub_parser.set_defaults(_run=module.run)

@@ -136,7 +136,12 @@ def run(args: argparse.Namespace) -> int:
         controller = (
             "plain" if args.controller == "plain" else _encrypted_controller(scenario, args)
         )
-        result = runner.run(scenario, controller, args.world, args.seed)
+        try:
+            result = runner.run(scenario, controller, args.world, args.seed)
+        finally:
+            close = getattr(controller, "close", None)
+            if callable(close):
+                close()
     except refused as exc:
         print(f"heform simulate: error: {exc}", file=sys.stderr)
         return EXIT_CONFIG

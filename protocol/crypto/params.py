@@ -13,7 +13,7 @@ import math
 from functools import cached_property
 from typing import Final, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from protocol.crypto.errors import ParameterError
 from protocol.crypto.security import SecurityEstimate, estimate_security
@@ -32,7 +32,7 @@ class ParamSet(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    name: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.:-]+$")
+    name: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.:@-]+$")
     n: int = Field(ge=1, le=8192, description="secret key length N")
     p: int = Field(ge=2, description="plaintext modulus; Z_p = [-p/2, p/2)")
     L: int = Field(ge=2, description="scale between plaintext and ciphertext: q = L·p")
@@ -115,8 +115,16 @@ class ParamSet(BaseModel):
 
     @property
     def digit_max(self) -> int:
-        """Largest |digit| D can produce (balanced top digits may reach ⌈B/2⌉)."""
-        return self.base - 1 if self.digits == "unsigned" else (self.base + 1) // 2
+        """Largest |digit| D can produce (the top digit of a balanced D when q ≠ B^l included)."""
+        if self.digits == "unsigned":
+            return self.base - 1
+        # Balanced digits lie in [⌈B/2⌉ − B, ⌈B/2⌉ − 1], so |d| <= ⌊B/2⌋. When q = B^l the top
+        # digit is balanced too (its carry is a multiple of q); otherwise it keeps the carry and
+        # can reach ⌊(q − 1)/B^(l−1)⌋ + 1.
+        low = self.base // 2
+        if self.base**self.n_digits == self.q:
+            return low
+        return max(low, (self.q - 1) // self.base ** (self.n_digits - 1) + 1)
 
     @property
     def digit_mean_square(self) -> float:
@@ -131,10 +139,22 @@ class ParamSet(BaseModel):
         """Primal-uSVP core-SVP estimate (see :mod:`protocol.crypto.security`)."""
         return estimate_security(self.n, self.q, self.error_sigma, self.secret_width)
 
+    def replace(self, **changes: object) -> ParamSet:
+        """A validated copy with some fields changed (invalid values raise ParameterError)."""
+        # model_copy(update=...) would skip validation and copy the cached security estimate
+        # of the old set, so rebuild from the fields instead.
+        data = {**self.model_dump(), **changes}
+        try:
+            return ParamSet.model_validate(data)
+        except ValidationError as exc:
+            cause = exc.errors()[0]
+            where = ".".join(str(x) for x in cause.get("loc", ())) or "parameters"
+            raise ParameterError(f"invalid parameter set: {where}: {cause['msg']}") from None
+
     def with_n(self, n: int) -> ParamSet:
         """The same set with key length N replaced (name suffixed)."""
         base = self.name.split("@")[0]
-        return self.model_copy(update={"n": n, "name": f"{base}@N{n}"}) if n != self.n else self
+        return self.replace(n=n, name=f"{base}@N{n}") if n != self.n else self
 
     def summary(self) -> dict[str, object]:
         """JSON-ready description: big integers as decimal strings."""

@@ -1,0 +1,300 @@
+"""Every Zenoh key expression of heform, under one prefix per fleet: ``heform/{fleet}/…``.
+
+Layout (``{id}`` is the 0-based agent id in decimal, no leading zeros)::
+
+    heform/{fleet}/agent/{id}/register       agent → edge   Register
+    heform/{fleet}/agent/{id}/register_ack   edge → agent   RegisterAck
+    heform/{fleet}/agent/{id}/step           agent → edge   StepRequest
+    heform/{fleet}/agent/{id}/result         edge → agent   StepResult
+    heform/{fleet}/agent/{id}/error          edge → agent   ErrorMessage
+    heform/{fleet}/edge/{edge_id}/alive      edge           liveliness token (no payload)
+    heform/{fleet}/edge/{edge_id}/status     edge → anyone  EdgeStatus
+    heform/{fleet}/sim/{id}/measurement      sim → agent    relative positions (simulator)
+    heform/{fleet}/sim/{id}/command          agent → sim    velocity command (simulator)
+    heform/{fleet}/sim/status                sim → anyone   simulator status
+
+The edge subscribes to ``heform/{fleet}/agent/*/register`` and ``…/agent/*/step``; agents
+watch ``heform/{fleet}/edge/*/alive`` to learn when an edge appears or vanishes.
+
+>>> step_key("lab", 2)
+'heform/lab/agent/2/step'
+>>> parse_agent_key("heform/lab/agent/2/step")
+AgentKey(fleet='lab', agent_id=2, channel='step')
+>>> expected_type("heform/lab/agent/2/step").__name__
+'StepRequest'
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from typing import Final, Literal
+
+from protocol.messages import (
+    EDGE_ID_PATTERN,
+    MAX_AGENT_ID,
+    MESSAGE_CLASSES,
+)
+from protocol.wire import ErrorCode, ProtocolError, WireModel
+
+__all__ = [
+    "AGENT_CHANNELS",
+    "EDGE_CHANNELS",
+    "FLEET_PATTERN",
+    "PREFIX",
+    "SIM_CHANNELS",
+    "AgentKey",
+    "EdgeKey",
+    "SimKey",
+    "agent_key",
+    "edge_alive_key",
+    "edge_alive_pattern",
+    "edge_status_key",
+    "edge_status_pattern",
+    "error_key",
+    "expected_type",
+    "parse_agent_key",
+    "parse_edge_key",
+    "parse_sim_key",
+    "register_ack_key",
+    "register_key",
+    "register_pattern",
+    "result_key",
+    "sim_command_key",
+    "sim_command_pattern",
+    "sim_measurement_key",
+    "sim_measurement_pattern",
+    "sim_status_key",
+    "step_key",
+    "step_pattern",
+    "validate_edge_id",
+    "validate_fleet",
+]
+
+PREFIX: Final = "heform"
+#: key chunks must not contain '/', '*', '$', '?' or '#' (Zenoh wildcards and reserved chars)
+FLEET_PATTERN: Final = r"^[A-Za-z0-9_-]{1,64}$"
+_FLEET_RE: Final = re.compile(FLEET_PATTERN)
+_EDGE_ID_RE: Final = re.compile(EDGE_ID_PATTERN)
+_AGENT_ID_RE: Final = re.compile(r"^(0|[1-9][0-9]{0,4})$")
+
+AgentChannel = Literal["register", "register_ack", "step", "result", "error"]
+EdgeChannel = Literal["alive", "status"]
+SimChannel = Literal["measurement", "command", "status"]
+AGENT_CHANNELS: Final[tuple[AgentChannel, ...]] = (
+    "register",
+    "register_ack",
+    "step",
+    "result",
+    "error",
+)
+EDGE_CHANNELS: Final[tuple[EdgeChannel, ...]] = ("alive", "status")
+SIM_CHANNELS: Final[tuple[SimChannel, ...]] = ("measurement", "command", "status")
+#: the message a payload on each agent/edge channel must decode to ("alive" has none)
+_CHANNEL_TYPE: Final[dict[str, str]] = {
+    "register": "register",
+    "register_ack": "register_ack",
+    "step": "step",
+    "result": "result",
+    "error": "error",
+    "status": "status",
+}
+
+
+@dataclass(frozen=True, slots=True)
+class AgentKey:
+    """A parsed ``heform/{fleet}/agent/{id}/{channel}`` key."""
+
+    fleet: str
+    agent_id: int
+    channel: AgentChannel
+
+
+@dataclass(frozen=True, slots=True)
+class EdgeKey:
+    """A parsed ``heform/{fleet}/edge/{edge_id}/{channel}`` key."""
+
+    fleet: str
+    edge_id: str
+    channel: EdgeChannel
+
+
+@dataclass(frozen=True, slots=True)
+class SimKey:
+    """A parsed simulator key; ``agent_id`` is None for ``heform/{fleet}/sim/status``."""
+
+    fleet: str
+    agent_id: int | None
+    channel: SimChannel
+
+
+def _malformed(message: str) -> ProtocolError:
+    return ProtocolError(ErrorCode.MALFORMED, message)
+
+
+def validate_fleet(fleet: str) -> str:
+    """``fleet`` if it is 1–64 of [A-Za-z0-9_-], else ProtocolError(MALFORMED)."""
+    if not isinstance(fleet, str) or not _FLEET_RE.match(fleet):
+        raise _malformed(f"fleet name {fleet!r} must match {FLEET_PATTERN}")
+    return fleet
+
+
+def validate_edge_id(edge_id: str) -> str:
+    """``edge_id`` if it is 1–64 of [A-Za-z0-9_-], else ProtocolError(MALFORMED)."""
+    if not isinstance(edge_id, str) or not _EDGE_ID_RE.match(edge_id):
+        raise _malformed(f"edge id {edge_id!r} must match {EDGE_ID_PATTERN}")
+    return edge_id
+
+
+def _agent(agent_id: int) -> str:
+    if type(agent_id) is not int or not 0 <= agent_id <= MAX_AGENT_ID:
+        raise _malformed(f"agent id {agent_id!r} must be an integer in [0, {MAX_AGENT_ID}]")
+    return str(agent_id)
+
+
+def agent_key(fleet: str, agent_id: int, channel: AgentChannel) -> str:
+    """``heform/{fleet}/agent/{id}/{channel}``."""
+    if channel not in AGENT_CHANNELS:
+        raise _malformed(f"unknown agent channel {channel!r}")
+    return f"{PREFIX}/{validate_fleet(fleet)}/agent/{_agent(agent_id)}/{channel}"
+
+
+def register_key(fleet: str, agent_id: int) -> str:
+    """Where an agent publishes its Register."""
+    return agent_key(fleet, agent_id, "register")
+
+
+def register_ack_key(fleet: str, agent_id: int) -> str:
+    """Where the edge answers a Register."""
+    return agent_key(fleet, agent_id, "register_ack")
+
+
+def step_key(fleet: str, agent_id: int) -> str:
+    """Where an agent publishes its StepRequests."""
+    return agent_key(fleet, agent_id, "step")
+
+
+def result_key(fleet: str, agent_id: int) -> str:
+    """Where the edge publishes StepResults for an agent."""
+    return agent_key(fleet, agent_id, "result")
+
+
+def error_key(fleet: str, agent_id: int) -> str:
+    """Where the edge publishes ErrorMessages for an agent."""
+    return agent_key(fleet, agent_id, "error")
+
+
+def register_pattern(fleet: str) -> str:
+    """The edge's subscription to every agent's Register."""
+    return f"{PREFIX}/{validate_fleet(fleet)}/agent/*/register"
+
+
+def step_pattern(fleet: str) -> str:
+    """The edge's subscription to every agent's StepRequests."""
+    return f"{PREFIX}/{validate_fleet(fleet)}/agent/*/step"
+
+
+def edge_alive_key(fleet: str, edge_id: str) -> str:
+    """The edge's liveliness token."""
+    return f"{PREFIX}/{validate_fleet(fleet)}/edge/{validate_edge_id(edge_id)}/alive"
+
+
+def edge_alive_pattern(fleet: str) -> str:
+    """What agents watch (liveliness subscriber) to see edges come and go."""
+    return f"{PREFIX}/{validate_fleet(fleet)}/edge/*/alive"
+
+
+def edge_status_key(fleet: str, edge_id: str) -> str:
+    """Where an edge publishes its EdgeStatus."""
+    return f"{PREFIX}/{validate_fleet(fleet)}/edge/{validate_edge_id(edge_id)}/status"
+
+
+def edge_status_pattern(fleet: str) -> str:
+    """Every edge's status of a fleet."""
+    return f"{PREFIX}/{validate_fleet(fleet)}/edge/*/status"
+
+
+def sim_measurement_key(fleet: str, agent_id: int) -> str:
+    """Where the simulator publishes agent ``id``'s measurements."""
+    return f"{PREFIX}/{validate_fleet(fleet)}/sim/{_agent(agent_id)}/measurement"
+
+
+def sim_measurement_pattern(fleet: str) -> str:
+    """Every agent's measurements."""
+    return f"{PREFIX}/{validate_fleet(fleet)}/sim/*/measurement"
+
+
+def sim_command_key(fleet: str, agent_id: int) -> str:
+    """Where agent ``id`` publishes its velocity command to the simulator."""
+    return f"{PREFIX}/{validate_fleet(fleet)}/sim/{_agent(agent_id)}/command"
+
+
+def sim_command_pattern(fleet: str) -> str:
+    """The simulator's subscription to every agent's command."""
+    return f"{PREFIX}/{validate_fleet(fleet)}/sim/*/command"
+
+
+def sim_status_key(fleet: str) -> str:
+    """Where the simulator publishes its status."""
+    return f"{PREFIX}/{validate_fleet(fleet)}/sim/status"
+
+
+def _split(key: object, section: str, fleet: str | None) -> list[str]:
+    """Chunks of a heform key of the given section, checking prefix, fleet and section."""
+    text = str(key)  # zenoh KeyExpr → str
+    parts = text.split("/")
+    if len(parts) < 3 or parts[0] != PREFIX or parts[2] != section:
+        raise _malformed(f"{text[:200]!r} is not a heform {section} key")
+    if not _FLEET_RE.match(parts[1]):
+        raise _malformed(f"bad fleet in key {text[:200]!r}")
+    if fleet is not None and parts[1] != fleet:
+        raise _malformed(f"key {text[:200]!r} belongs to another fleet than {fleet!r}")
+    return parts
+
+
+def _parse_id(chunk: str, key: str) -> int:
+    if not _AGENT_ID_RE.match(chunk) or int(chunk) > MAX_AGENT_ID:
+        raise _malformed(f"bad agent id in key {key[:200]!r}")
+    return int(chunk)
+
+
+def parse_agent_key(key: object, fleet: str | None = None) -> AgentKey:
+    """(fleet, agent id, channel) of an agent key; MALFORMED for anything else."""
+    parts = _split(key, "agent", fleet)
+    if len(parts) != 5 or parts[4] not in AGENT_CHANNELS:
+        raise _malformed(f"{str(key)[:200]!r} is not a heform agent key")
+    channel: AgentChannel = parts[4]  # type: ignore[assignment]
+    return AgentKey(parts[1], _parse_id(parts[3], str(key)), channel)
+
+
+def parse_edge_key(key: object, fleet: str | None = None) -> EdgeKey:
+    """(fleet, edge id, channel) of an edge key; MALFORMED for anything else."""
+    parts = _split(key, "edge", fleet)
+    if len(parts) != 5 or parts[4] not in EDGE_CHANNELS or not _EDGE_ID_RE.match(parts[3]):
+        raise _malformed(f"{str(key)[:200]!r} is not a heform edge key")
+    channel: EdgeChannel = parts[4]  # type: ignore[assignment]
+    return EdgeKey(parts[1], parts[3], channel)
+
+
+def parse_sim_key(key: object, fleet: str | None = None) -> SimKey:
+    """(fleet, agent id or None, channel) of a simulator key; MALFORMED for anything else."""
+    parts = _split(key, "sim", fleet)
+    if len(parts) == 4 and parts[3] == "status":
+        return SimKey(parts[1], None, "status")
+    if len(parts) != 5 or parts[4] not in ("measurement", "command"):
+        raise _malformed(f"{str(key)[:200]!r} is not a heform simulator key")
+    channel: SimChannel = parts[4]  # type: ignore[assignment]
+    return SimKey(parts[1], _parse_id(parts[3], str(key)), channel)
+
+
+def expected_type(key: object) -> type[WireModel]:
+    """The message class a payload on this agent or edge key must decode to."""
+    text = str(key)
+    parts = text.split("/")
+    channel = parse_agent_key(text).channel if len(parts) > 2 and parts[2] == "agent" else None
+    if channel is None:
+        edge_channel = parse_edge_key(text).channel
+        if edge_channel == "alive":
+            raise _malformed("liveliness tokens carry no message")
+        channel = edge_channel
+    return MESSAGE_CLASSES[_CHANNEL_TYPE[channel]]
