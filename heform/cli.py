@@ -25,6 +25,7 @@ COMMANDS: Final[dict[str, str]] = {
     "up": "heform.commands.up",
     "conformance": "heform.commands.conformance",
     "reproduce": "heform.commands.reproduce",
+    "schema": "heform.commands.schema",
 }
 
 

@@ -339,7 +339,9 @@ def start_web_viewer(web_port: int | None = None, grpc_port: int | None = None) 
         "--port", str(grpc),
         "--web-viewer-port", str(web_port),
     ]  # fmt: skip
-    proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+    # The viewer's INFO lines would drown the caller's output; warnings and errors still show.
+    env = {**os.environ, "RUST_LOG": os.environ.get("RUST_LOG", "warn")}
+    proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, env=env)
     viewer = WebViewer(proc, web_port, grpc)
     deadline = time.monotonic() + VIEWER_START_TIMEOUT_S
     while not (_accepts(grpc) and _accepts(web_port)):
@@ -444,6 +446,41 @@ class RerunSink:
         self.log(path, rr.Scalars(float(value)), t, time_s)
 
     # ---- world entities (the sim) -------------------------------------------------------------
+
+    def setup_world(self, n_robots: int) -> None:
+        """Static y-up transform of ``world`` and the default layout (sent by the sim only).
+
+        Rerun's 2D views draw +y downwards (view coordinates are ignored in 2D, rerun issue
+        #1387), so ``world`` carries a static scale (1, −1, 1) and the formation view is rooted
+        at ``/`` for that transform to apply; logged coordinates stay the world's own.
+        """
+        if self.rec is None:
+            return
+        import rerun as rr
+        import rerun.blueprint as rrb
+
+        self.rec.log("world", rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
+        agents = range(1, n_robots + 1)
+
+        def series(name: str, *whats: str) -> rrb.TimeSeriesView:
+            """One time-series view over the given per-agent entities (``/**`` includes itself)."""
+            contents = [f"agent/{i}/{w}/**" for i in agents for w in whats]
+            return rrb.TimeSeriesView(origin="/", contents=contents, name=name)
+
+        blueprint = rrb.Blueprint(
+            rrb.Horizontal(
+                rrb.Spatial2DView(origin="/", contents="world/**", name="formation"),
+                rrb.Vertical(
+                    series("mu_hat (encrypted vs plain)", "mu_hat", "mu_hat_plain"),
+                    series("distance error (m)", "distance_error"),
+                    rrb.Tabs(
+                        series("noise bits", "noise_bits"), series("latency (ms)", "latency_ms")
+                    ),
+                ),
+                column_shares=[3, 2],
+            )
+        )
+        self.rec.send_blueprint(blueprint, make_active=True, make_default=True)
 
     def log_robots(self, t: int, time_s: float, positions: npt.ArrayLike, radius: float) -> None:
         """``world/robots``: one disc per robot, coloured and labelled 1..n; extends the trails."""

@@ -144,6 +144,8 @@ class ChildSpec:
     may_exit: bool = False
     #: children of one group (e.g. the agents) are stopped together; groups in reverse order
     group: str = ""
+    #: stdout and stderr go here (None: the supervisor's stderr; never its stdout)
+    log_path: Path | None = None
 
 
 @dataclass
@@ -190,29 +192,59 @@ class Supervisor:
         print(f"[heform up {time.monotonic() - self._t0:6.1f}s] {text}", file=self.progress)
         self.progress.flush()
 
-    def start(self, spec: ChildSpec) -> Child:
-        """Start ``spec`` and block until it is ready (or raise SupervisorError)."""
-        self.say(f"starting {spec.name}: {' '.join(spec.argv[2:]) or spec.argv[0]}")
+    def start(self, spec: ChildSpec, *, wait: bool = True) -> Child:
+        """Start ``spec``; with ``wait`` block until it is ready (or raise SupervisorError)."""
+        self.say(f"starting {spec.name}")
+        log.debug("%s: %s", spec.name, " ".join(spec.argv))
         env = dict(os.environ)
         env.update(spec.env or {})
+        # Children never write to our stdout: it may carry the run's JSON.
+        out: IO[bytes] | int = sys.stderr.fileno()
+        if spec.log_path is not None:
+            out = open(spec.log_path, "ab")  # noqa: SIM115 - closed below, the child keeps a copy
+            out.write(f"$ {' '.join(spec.argv)}\n".encode())
+            out.flush()
         try:
             proc = subprocess.Popen(
-                list(spec.argv), env=env, preexec_fn=_child_setup, stdin=subprocess.DEVNULL
+                list(spec.argv),
+                env=env,
+                preexec_fn=_child_setup,
+                stdin=subprocess.DEVNULL,
+                stdout=out,
+                stderr=subprocess.STDOUT,
             )
         except OSError as exc:
             raise SupervisorError(f"{spec.name}: cannot start: {exc}") from None
+        finally:
+            if not isinstance(out, int):
+                out.close()  # the child holds its own descriptor
         child = Child(spec, proc)
         self.children.append(child)
-        if spec.ready is not None:
-            wait_for(
-                spec.ready,
-                spec.ready_timeout_s,
-                spec.name,
-                alive=child.alive,
-                stop=self.stop_event,
+        if wait:
+            if spec.ready is not None:
+                wait_for(
+                    spec.ready,
+                    spec.ready_timeout_s,
+                    spec.name,
+                    alive=child.alive,
+                    stop=self.stop_event,
+                )
+            self.say(
+                f"{spec.name} ready (pid {proc.pid}, {time.monotonic() - child.started:.1f} s)"
             )
-        self.say(f"{spec.name} ready (pid {proc.pid}, {time.monotonic() - child.started:.1f} s)")
         return child
+
+    def wait_ready(self, condition: Callable[[], bool], timeout_s: float, what: str) -> None:
+        """Wait for a condition over several children (any failing child aborts the wait)."""
+        t0 = time.monotonic()
+        wait_for(
+            condition,
+            timeout_s,
+            what,
+            alive=lambda: self.failed() is None,
+            stop=self.stop_event,
+        )
+        self.say(f"{what}: ready ({time.monotonic() - t0:.1f} s)")
 
     def failed(self) -> Child | None:
         """The first child that exited when it should not have (non-zero, or any exit if

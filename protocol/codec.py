@@ -30,6 +30,7 @@ from typing import Final, TypeVar, overload
 
 import msgpack
 from pydantic import BaseModel, ValidationError
+from pydantic_core import ErrorDetails
 
 from protocol.messages import (
     MAX_AGENT_ID,
@@ -179,15 +180,19 @@ def _small_int(value: object, top: int) -> int | None:
 
 def _describe(exc: ValidationError, code: ErrorCode) -> str:
     """The first error of the reported class, located by its field path (no input values)."""
-    errors = exc.errors(include_url=False, include_input=False)
-    chosen = next((e for e in errors if _code_of(e["type"]) is code), errors[0])
+    errors = exc.errors(include_url=False)
+    chosen = next((e for e in errors if _code_of(e) is code), errors[0])
     loc = ".".join(str(p) for p in chosen["loc"]) or "message"
     more = f" (+{len(errors) - 1} more)" if len(errors) > 1 else ""
     return f"{loc}: {chosen['msg']}{more}"[:MAX_ERROR_TEXT]
 
 
-def _code_of(err_type: str) -> ErrorCode:
-    """Map a pydantic error type onto an ErrorCode."""
+def _code_of(err: ErrorDetails) -> ErrorCode:
+    """Map a pydantic error onto an ErrorCode."""
+    err_type = err["type"]
+    if err_type in ("literal_error", "enum") and not isinstance(err.get("input"), str):
+        # every literal and enum here is text (v is checked before validation)
+        return ErrorCode.BAD_TYPE
     if err_type == "missing":
         return ErrorCode.MISSING_FIELD
     if err_type in _CUSTOM_CODES:
@@ -296,7 +301,7 @@ def decode(
     try:
         return cls.model_validate(obj, context={"wire": True, "check_entries": check_entries})
     except ValidationError as exc:
-        codes = {_code_of(e["type"]) for e in exc.errors(include_url=False, include_input=False)}
+        codes = {_code_of(e) for e in exc.errors(include_url=False)}
         code = next(c for c in _PRECEDENCE if c in codes)
         raise fail(code, _describe(exc, code)) from None
     except ProtocolError:

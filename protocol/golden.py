@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Final
 
 import numpy as np
+from pydantic import BaseModel
 
 from protocol.codec import decode, encode
 from protocol.crypto.lwe import Ciphertext, Context, Enc2Ciphertext, SecretKey
@@ -211,7 +212,7 @@ def blocks_of(msg: Message) -> Iterator[tuple[str, CiphertextBlock]]:
         elif isinstance(node, tuple):
             for i, item in enumerate(node):
                 yield from walk(item, f"{path}.{i}" if path else str(i))
-        elif hasattr(node, "model_fields"):
+        elif isinstance(node, BaseModel):
             for name in type(node).model_fields:
                 yield from walk(getattr(node, name), f"{path}.{name}" if path else name)
 
@@ -231,7 +232,7 @@ def describe(node: object) -> object:
         }
     if isinstance(node, tuple):
         return [describe(v) for v in node]
-    if hasattr(node, "model_fields"):
+    if isinstance(node, BaseModel):
         return {name: describe(getattr(node, name)) for name in type(node).model_fields}
     if isinstance(node, ErrorCode):
         return node.value

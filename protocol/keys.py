@@ -9,9 +9,10 @@ Layout (``{id}`` is the 0-based agent id in decimal, no leading zeros)::
     heform/{fleet}/agent/{id}/error          edge → agent   ErrorMessage
     heform/{fleet}/edge/{edge_id}/alive      edge           liveliness token (no payload)
     heform/{fleet}/edge/{edge_id}/status     edge → anyone  EdgeStatus
-    heform/{fleet}/sim/{id}/measurement      sim → agent    relative positions (simulator)
-    heform/{fleet}/sim/{id}/command          agent → sim    velocity command (simulator)
-    heform/{fleet}/sim/status                sim → anyone   simulator status
+
+The simulator's plaintext sensor/actuator traffic is deliberately NOT under this prefix: it
+stands for each robot's own on-board link and lives on ``heform-sim/**``
+(:mod:`protocol.sim_messages`), so that ``heform/**`` never carries a plaintext measurement.
 
 The edge subscribes to ``heform/{fleet}/agent/*/register`` and ``…/agent/*/step``; agents
 watch ``heform/{fleet}/edge/*/alive`` to learn when an edge appears or vanishes.
@@ -42,10 +43,8 @@ __all__ = [
     "EDGE_CHANNELS",
     "FLEET_PATTERN",
     "PREFIX",
-    "SIM_CHANNELS",
     "AgentKey",
     "EdgeKey",
-    "SimKey",
     "agent_key",
     "edge_alive_key",
     "edge_alive_pattern",
@@ -55,16 +54,10 @@ __all__ = [
     "expected_type",
     "parse_agent_key",
     "parse_edge_key",
-    "parse_sim_key",
     "register_ack_key",
     "register_key",
     "register_pattern",
     "result_key",
-    "sim_command_key",
-    "sim_command_pattern",
-    "sim_measurement_key",
-    "sim_measurement_pattern",
-    "sim_status_key",
     "step_key",
     "step_pattern",
     "validate_edge_id",
@@ -80,7 +73,6 @@ _AGENT_ID_RE: Final = re.compile(r"^(0|[1-9][0-9]{0,4})$")
 
 AgentChannel = Literal["register", "register_ack", "step", "result", "error"]
 EdgeChannel = Literal["alive", "status"]
-SimChannel = Literal["measurement", "command", "status"]
 AGENT_CHANNELS: Final[tuple[AgentChannel, ...]] = (
     "register",
     "register_ack",
@@ -89,7 +81,6 @@ AGENT_CHANNELS: Final[tuple[AgentChannel, ...]] = (
     "error",
 )
 EDGE_CHANNELS: Final[tuple[EdgeChannel, ...]] = ("alive", "status")
-SIM_CHANNELS: Final[tuple[SimChannel, ...]] = ("measurement", "command", "status")
 #: the message a payload on each agent/edge channel must decode to ("alive" has none)
 _CHANNEL_TYPE: Final[dict[str, str]] = {
     "register": "register",
@@ -117,15 +108,6 @@ class EdgeKey:
     fleet: str
     edge_id: str
     channel: EdgeChannel
-
-
-@dataclass(frozen=True, slots=True)
-class SimKey:
-    """A parsed simulator key; ``agent_id`` is None for ``heform/{fleet}/sim/status``."""
-
-    fleet: str
-    agent_id: int | None
-    channel: SimChannel
 
 
 def _malformed(message: str) -> ProtocolError:
@@ -214,31 +196,6 @@ def edge_status_pattern(fleet: str) -> str:
     return f"{PREFIX}/{validate_fleet(fleet)}/edge/*/status"
 
 
-def sim_measurement_key(fleet: str, agent_id: int) -> str:
-    """Where the simulator publishes agent ``id``'s measurements."""
-    return f"{PREFIX}/{validate_fleet(fleet)}/sim/{_agent(agent_id)}/measurement"
-
-
-def sim_measurement_pattern(fleet: str) -> str:
-    """Every agent's measurements."""
-    return f"{PREFIX}/{validate_fleet(fleet)}/sim/*/measurement"
-
-
-def sim_command_key(fleet: str, agent_id: int) -> str:
-    """Where agent ``id`` publishes its velocity command to the simulator."""
-    return f"{PREFIX}/{validate_fleet(fleet)}/sim/{_agent(agent_id)}/command"
-
-
-def sim_command_pattern(fleet: str) -> str:
-    """The simulator's subscription to every agent's command."""
-    return f"{PREFIX}/{validate_fleet(fleet)}/sim/*/command"
-
-
-def sim_status_key(fleet: str) -> str:
-    """Where the simulator publishes its status."""
-    return f"{PREFIX}/{validate_fleet(fleet)}/sim/status"
-
-
 def _split(key: object, section: str, fleet: str | None) -> list[str]:
     """Chunks of a heform key of the given section, checking prefix, fleet and section."""
     text = str(key)  # zenoh KeyExpr → str
@@ -274,17 +231,6 @@ def parse_edge_key(key: object, fleet: str | None = None) -> EdgeKey:
         raise _malformed(f"{str(key)[:200]!r} is not a heform edge key")
     channel: EdgeChannel = parts[4]  # type: ignore[assignment]
     return EdgeKey(parts[1], parts[3], channel)
-
-
-def parse_sim_key(key: object, fleet: str | None = None) -> SimKey:
-    """(fleet, agent id or None, channel) of a simulator key; MALFORMED for anything else."""
-    parts = _split(key, "sim", fleet)
-    if len(parts) == 4 and parts[3] == "status":
-        return SimKey(parts[1], None, "status")
-    if len(parts) != 5 or parts[4] not in ("measurement", "command"):
-        raise _malformed(f"{str(key)[:200]!r} is not a heform simulator key")
-    channel: SimChannel = parts[4]  # type: ignore[assignment]
-    return SimKey(parts[1], _parse_id(parts[3], str(key)), channel)
 
 
 def expected_type(key: object) -> type[WireModel]:

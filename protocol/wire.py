@@ -331,9 +331,7 @@ def ciphertext_from_block(
     entries = block_entries(ctx, block.kind, shape)
     want = math.prod(entries) * block.width
     if len(block.data) != want:
-        raise ProtocolError(
-            ErrorCode.BAD_SHAPE, f"block needs {want} bytes, got {len(block.data)}"
-        )
+        raise ProtocolError(ErrorCode.BAD_SHAPE, f"block needs {want} bytes, got {len(block.data)}")
     try:
         data = ctx.ring.from_bytes(block.data, entries)
     except ModulusRangeError as exc:

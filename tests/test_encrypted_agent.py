@@ -77,9 +77,14 @@ def test_estimator_stops_the_drift_encrypted() -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("graph", "mu", "steps"), [
-    ("triangle", -0.08, 300), ("square-diagonal", 0.05, 600), ("square-diagonal", -0.08, 600),
-])
+@pytest.mark.parametrize(
+    ("graph", "mu", "steps"),
+    [
+        ("triangle", -0.08, 300),
+        ("square-diagonal", 0.05, 600),
+        ("square-diagonal", -0.08, 600),
+    ],
+)
 def test_estimator_stops_the_drift_encrypted_more(graph: str, mu: float, steps: int) -> None:
     speeds = _drift_speeds(graph, mu, steps)
     assert speeds[False] > 1e-3

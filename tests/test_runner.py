@@ -224,10 +224,7 @@ def test_random_rigid_long_run() -> None:
 
 
 def _main(argv: list[str], monkeypatch: pytest.MonkeyPatch) -> int:
-    """heform.cli.main; sub-commands other engineers have not written yet are left out."""
-    missing = [n for n, mod in cli.COMMANDS.items() if importlib.util.find_spec(mod) is None]
-    if missing:
-        monkeypatch.setattr(cli, "COMMANDS", {"simulate": cli.COMMANDS["simulate"]})
+    """heform.cli.main (``monkeypatch`` is for tests that hide modules)."""
     return cli.main(argv)
 
 
@@ -323,24 +320,8 @@ def _subprocess(args: list[str]) -> subprocess.CompletedProcess[str]:
     )
 
 
-def test_cli_subprocess_simulate_only() -> None:
-    """A real process running the simulate sub-command through heform.cli.main."""
-    code = (
-        "import sys; from heform import cli;"
-        " cli.COMMANDS = {'simulate': cli.COMMANDS['simulate']};"
-        " sys.exit(cli.main(sys.argv[1:]))"
-    )
-    proc = _subprocess(["-c", code, "simulate", "--controller", "plain", "--steps", "50", "--json"])
-    assert proc.returncode == 0, proc.stderr
-    out = json.loads(proc.stdout)
-    assert set(out) >= JSON_KEYS and out["steps"] == 50
-
-
 def test_cli_subprocess_python_m_heform() -> None:
-    """``python -m heform simulate --controller plain --steps 50 --json``."""
-    missing = [m for m in cli.COMMANDS.values() if importlib.util.find_spec(m) is None]
-    if missing:
-        pytest.skip(f"heform sub-commands not written yet: {missing}")
+    """A real ``python -m heform simulate --controller plain --steps 50 --json`` process."""
     proc = _subprocess(
         ["-m", "heform", "simulate", "--controller", "plain", "--steps", "50", "--json"]
     )
@@ -348,3 +329,4 @@ def test_cli_subprocess_python_m_heform() -> None:
     out = json.loads(proc.stdout)
     assert set(out) >= JSON_KEYS and out["steps"] == 50
     assert out["mu_hat_max_abs_diff_vs_plain"] is None
+    assert out["mu_hat_final"]["1-2"] == pytest.approx(0.1, abs=0.02)  # 50 steps: near 0.1

@@ -82,6 +82,10 @@ class ZeroPool:
 
     def take(self, count: int) -> Elems:
         """``count`` blocks, stacked; computed on the spot (and counted) when the pool is dry."""
+        if count == 0:
+            # np.stack refuses an empty list; an empty message still needs a well-shaped O.
+            ps = self.ctx.params
+            return self.ctx.ring.zeros((0, ps.rows, ps.n + 1))
         out: list[Elems] = []
         with self._cond:
             while self._items and len(out) < count:

@@ -177,9 +177,7 @@ def export_vectors(
     for k in range(counts.add):
         a, b = k % n_small, (k + 1) % n_small
         # Shape-(1,) batches: the rings are written for arrays, not 0-d scalars.
-        s = ctx.add(
-            ctx.ciphertext_from_ints([c_ints[a]]), ctx.ciphertext_from_ints([c_ints[b]])
-        )
+        s = ctx.add(ctx.ciphertext_from_ints([c_ints[a]]), ctx.ciphertext_from_ints([c_ints[b]]))
         add_cases.append(
             {
                 "id": f"add-{k}",
@@ -409,9 +407,7 @@ def verify_vectors(doc: dict[str, Any]) -> VerifyReport:
             zero = zero and dm == 0
             worst = max(worst, abs(dn))
         rep.add(f"{cid}: rows − m·R decrypt to 0", zero)
-        rep.add(
-            f"{cid}: O noise <= error_max", worst <= ps.error_max, f"{worst} vs {ps.error_max}"
-        )
+        rep.add(f"{cid}: O noise <= error_max", worst <= ps.error_max, f"{worst} vs {ps.error_max}")
 
     for k, case in enumerate(_cases(doc, "add")):
         where = f"cases.add[{k}]"

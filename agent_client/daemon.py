@@ -1,0 +1,813 @@
+"""The agent daemon: one robot's controller, with its key, talking to the edge over Zenoh.
+
+Per step: the robot's measurement arrives on the sim link (``heform-sim/**``, the robot's own
+sensor wire) → :meth:`EncryptedAgent.prepare` → StepRequest on the edge bus (``heform/**``,
+ciphertexts only) → StepResult within the deadline → :meth:`EncryptedAgent.finish` → velocity
+command back on the sim link. Late or lost results are counted and logged and the command for
+that step is held or zeroed (``--on-deadline hold|stop``). UNKNOWN_KEY_SET / UNKNOWN_AGENT make
+the agent register again and retry (an edge restart loses nothing). A plaintext shadow
+controller fed the same measurements tracks what the encrypted one should compute.
+
+The secret key is generated in this process and never leaves it (except into an optional 0600
+key file, see :mod:`agent_client.keyfile`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Final, Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from agent_client.encrypted import EncryptedAgent
+from protocol import keys as K
+from protocol import sim_messages as S
+from protocol.codec import decode, encode
+from protocol.control import dataflow as df
+from protocol.control.law import AgentMeasurement, PlainAgentController
+from protocol.crypto.params import ParamSet, get_preset
+from protocol.crypto.rng import CryptoRng
+from protocol.messages import (
+    EVAL_KEY_ORDER,
+    EdgeInput,
+    EdgeSpec,
+    ErrorMessage,
+    EstimatorInput,
+    EvalKeys,
+    Register,
+    RegisterAck,
+    StepRequest,
+    StepResult,
+    key_set_id,
+)
+from protocol.wire import (
+    ErrorCode,
+    ProtocolError,
+    block_from_ciphertext,
+    ciphertext_from_block,
+)
+
+if TYPE_CHECKING:
+    import zenoh
+
+    from heform.rerun_sink import RerunSink
+    from protocol.control.scenario import Scenario
+
+log = logging.getLogger("heform.agent")
+
+OnDeadline = Literal["hold", "stop"]
+
+DEFAULT_FLEET: Final[str] = "default"
+# Real time: the command must be out before the next measurement (Ts = 100 ms); leave 10 %.
+REALTIME_DEADLINE_FRACTION: Final[float] = 0.9
+# Lockstep: the world waits for us, so the deadline only guards against a vanished edge.
+LOCKSTEP_DEADLINE_MS: Final[float] = 5000.0
+# Registration: first wait for the ack, doubling per attempt up to the cap, within a total bound.
+REGISTER_FIRST_WAIT_S: Final[float] = 0.5
+REGISTER_MAX_WAIT_S: Final[float] = 4.0
+DEFAULT_REGISTER_TIMEOUT_S: Final[float] = 30.0
+# Re-registrations + retries one step may cost before it counts as failed.
+MAX_STEP_ATTEMPTS: Final[int] = 3
+# Granularity of every wait: how fast SIGINT/SIGTERM is noticed at worst.
+POLL_S: Final[float] = 0.05
+# Microseconds since the epoch start the sequence: a restarted agent (same key file, same key
+# set) continues above every seq the edge has seen, with no state kept on disk.
+SEQ_CLOCK_NS_PER_SEQ: Final[int] = 1000
+RE_REGISTER_CODES: Final[frozenset[ErrorCode]] = frozenset(
+    {ErrorCode.UNKNOWN_KEY_SET, ErrorCode.UNKNOWN_AGENT}
+)
+RESYNC_CODES: Final[frozenset[ErrorCode]] = frozenset(
+    {ErrorCode.STALE_SEQ, ErrorCode.DUPLICATE_SEQ}
+)
+
+
+class RegistrationError(RuntimeError):
+    """No edge acknowledged the registration in time, or an edge refused it."""
+
+
+# -- wire <-> ciphertext objects ---------------------------------------------------------------
+
+
+def eval_keys_to_wire(keys: df.EvalKeys) -> EvalKeys:
+    """The agent's Enc2 gain keys as wire blocks."""
+    return EvalKeys(**{name: block_from_ciphertext(getattr(keys, name)) for name in EVAL_KEY_ORDER})
+
+
+def inputs_to_wire(inputs: Sequence[df.EdgeInput]) -> tuple[EdgeInput, ...]:
+    """One step's per-edge ciphertexts as wire models."""
+    out = []
+    for e in inputs:
+        est = None
+        if e.estimator is not None:
+            s = e.estimator
+            est = EstimatorInput(
+                y=block_from_ciphertext(s.y),
+                mu=block_from_ciphertext(s.mu),
+                xi=block_from_ciphertext(s.xi),
+            )
+        out.append(
+            EdgeInput(
+                edge=e.edge,
+                z=block_from_ciphertext(e.z),
+                z_inv=block_from_ciphertext(e.z_inv),
+                e=block_from_ciphertext(e.e),
+                estimator=est,
+            )
+        )
+    return tuple(out)
+
+
+def outputs_from_wire(result: StepResult, param_set: str) -> list[df.EdgeOutput]:
+    """The edge's result blocks as ciphertext objects (kind, shape and set checked)."""
+
+    def enc(block: Any, shape: tuple[int, ...]) -> Any:
+        return ciphertext_from_block(block, param_set, "enc", shape)
+
+    return [
+        df.EdgeOutput(
+            edge=o.edge,
+            gradient=enc(o.gradient, (2,)),
+            compensation=None if o.compensation is None else enc(o.compensation, (2,)),
+            xi_next=None if o.xi_next is None else enc(o.xi_next, ()),
+        )
+        for o in result.edges
+    ]
+
+
+def agent_rng(agent_id: int, *, seed: int | None, key_seed: bytes | None) -> CryptoRng:
+    """The agent's random stream: from its key file, from a test seed, or fresh from the OS.
+
+    With ``seed`` the stream is the one ``heform simulate --seed`` gives agent ``agent_id``
+    (root.spawn per agent in order), so the live run is comparable bit for bit.
+    """
+    if key_seed is not None:
+        from agent_client.keyfile import KeyThenFreshRng
+
+        return KeyThenFreshRng(key_seed)
+    if seed is not None:
+        root = CryptoRng.from_seed(seed)
+        rng = root.spawn("agent-0")
+        for j in range(1, agent_id + 1):
+            rng = root.spawn(f"agent-{j}")
+        return rng
+    return CryptoRng()
+
+
+def percentile(values: Sequence[float], q: float) -> float | None:
+    """The q-th percentile (nearest rank), None without samples."""
+    if not values:
+        return None
+    s = sorted(values)
+    return float(s[max(0, min(len(s) - 1, round(q / 100.0 * (len(s) - 1))))])
+
+
+# -- the edge-bus client ---------------------------------------------------------------------
+
+
+@dataclass
+class _Mailbox:
+    """Replies from the edge, matched to the request that is waiting for them."""
+
+    cond: threading.Condition = field(default_factory=threading.Condition)
+    results: dict[int, StepResult] = field(default_factory=dict)
+    errors: dict[int | None, ErrorMessage] = field(default_factory=dict)
+    acks: dict[str, RegisterAck] = field(default_factory=dict)
+    waiting: set[int] = field(default_factory=set)
+    late: int = 0
+    rejected: int = 0
+
+
+class EdgeClient:
+    """An agent's end of the edge bus: register, send steps, receive results and errors."""
+
+    def __init__(self, session: zenoh.Session, fleet: str, agent_id: int) -> None:
+        import zenoh
+
+        self.fleet = K.validate_fleet(fleet)
+        self.agent_id = agent_id
+        self.box = _Mailbox()
+        # Replies first: our subscriptions reach the router before our first request does.
+        self._subs = [
+            session.declare_subscriber(K.result_key(fleet, agent_id), self._on_result),
+            session.declare_subscriber(K.error_key(fleet, agent_id), self._on_error),
+            session.declare_subscriber(K.register_ack_key(fleet, agent_id), self._on_ack),
+        ]
+        opts = {
+            "congestion_control": zenoh.CongestionControl.BLOCK,
+            "reliability": zenoh.Reliability.RELIABLE,
+        }
+        self._step_pub = session.declare_publisher(K.step_key(fleet, agent_id), **opts)
+        self._reg_pub = session.declare_publisher(K.register_key(fleet, agent_id), **opts)
+
+    # -- callbacks (zenoh threads) --------------------------------------------------------------
+    def _on_result(self, sample: zenoh.Sample) -> None:
+        try:
+            res = decode(sample.payload.to_bytes(), StepResult)
+            if res.agent_id != self.agent_id:
+                raise ProtocolError(ErrorCode.MALFORMED, "result for another agent")
+        except ProtocolError as exc:
+            with self.box.cond:
+                self.box.rejected += 1
+            log.warning("rejected a result: %s", exc)
+            return
+        with self.box.cond:
+            if res.seq in self.box.waiting:
+                self.box.results[res.seq] = res
+                self.box.cond.notify_all()
+            else:
+                self.box.late += 1  # after its deadline, or a second edge's duplicate
+
+    def _on_error(self, sample: zenoh.Sample) -> None:
+        try:
+            err = decode(sample.payload.to_bytes(), ErrorMessage)
+        except ProtocolError as exc:
+            log.warning("rejected an error message: %s", exc)
+            return
+        with self.box.cond:
+            self.box.errors[err.seq] = err
+            self.box.cond.notify_all()
+
+    def _on_ack(self, sample: zenoh.Sample) -> None:
+        try:
+            ack = decode(sample.payload.to_bytes(), RegisterAck)
+        except ProtocolError as exc:
+            log.warning("rejected a register ack: %s", exc)
+            return
+        with self.box.cond:
+            self.box.acks[ack.key_set_id] = ack
+            self.box.cond.notify_all()
+
+    # -- requests ----------------------------------------------------------------------------
+    def register(
+        self,
+        payload: bytes,
+        ksid: str,
+        *,
+        timeout_s: float,
+        stop: threading.Event | None = None,
+    ) -> RegisterAck:
+        """Publish Register until an ack for ``ksid`` arrives (bounded waits, bounded total)."""
+        deadline = time.monotonic() + timeout_s
+        wait = REGISTER_FIRST_WAIT_S
+        attempt = 0
+        with self.box.cond:
+            self.box.acks.pop(ksid, None)
+            self.box.errors.pop(None, None)
+        while True:
+            attempt += 1
+            self._reg_pub.put(payload)
+            until = min(deadline, time.monotonic() + wait)
+            with self.box.cond:
+                while True:
+                    ack = self.box.acks.pop(ksid, None)
+                    if ack is not None:
+                        log.info(
+                            "registered key set %s… with edge %s (attempt %d)",
+                            ksid[:12],
+                            ack.edge_id,
+                            attempt,
+                        )
+                        return ack
+                    err = self.box.errors.pop(None, None)
+                    if err is not None:
+                        raise RegistrationError(
+                            f"edge refused registration: {err.code.value}: {err.message}"
+                        )
+                    left = until - time.monotonic()
+                    if left <= 0 or (stop is not None and stop.is_set()):
+                        break
+                    self.box.cond.wait(min(left, POLL_S))
+            if stop is not None and stop.is_set():
+                raise RegistrationError("interrupted while registering")
+            if time.monotonic() >= deadline:
+                raise RegistrationError(
+                    f"no edge acknowledged the registration within {timeout_s:g} s"
+                    f" ({attempt} attempts)"
+                )
+            log.info("no register ack after %.1f s; retrying", wait)
+            wait = min(REGISTER_MAX_WAIT_S, 2 * wait)
+
+    def request(
+        self,
+        payload: bytes,
+        seq: int,
+        *,
+        until: float,
+        stop: threading.Event | None = None,
+    ) -> StepResult | ErrorMessage | None:
+        """Publish a step and wait until ``until`` (monotonic) for its result or error."""
+        with self.box.cond:
+            self.box.waiting.add(seq)
+        try:
+            self._step_pub.put(payload)
+            with self.box.cond:
+                while True:
+                    res = self.box.results.pop(seq, None)
+                    if res is not None:
+                        return res
+                    err = self.box.errors.pop(seq, None)
+                    if err is not None:
+                        return err
+                    left = until - time.monotonic()
+                    if left <= 0 or (stop is not None and stop.is_set()):
+                        return None
+                    self.box.cond.wait(min(left, POLL_S))
+        finally:
+            with self.box.cond:
+                self.box.waiting.discard(seq)
+                self.box.results.pop(seq, None)
+
+    def close(self) -> None:
+        """Undeclare everything."""
+        for entity in (*self._subs, self._step_pub, self._reg_pub):
+            with contextlib.suppress(Exception):
+                entity.undeclare()
+
+
+# -- the agent -----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """Settings of one agent daemon (``agent_id`` 0-based, as on the wire)."""
+
+    agent_id: int
+    fleet: str = DEFAULT_FLEET
+    graph: str = "triangle"
+    mu: tuple[str, ...] | None = None
+    preset: str = "paper"
+    mode: Literal["evolve", "refresh"] = "evolve"
+    estimator: bool = True
+    on_deadline: OnDeadline = "hold"
+    deadline_ms: float | None = None
+    lockstep: bool = False
+    ts: float = 0.1
+    seed: int | None = None
+    key_file: Path | None = None
+    register_timeout_s: float = DEFAULT_REGISTER_TIMEOUT_S
+    pool_capacity: int = 0
+    metrics_out: Path | None = None
+
+    @property
+    def deadline_s(self) -> float:
+        """Measurement-to-command deadline in seconds."""
+        if self.deadline_ms is not None:
+            return self.deadline_ms / 1000.0
+        if self.lockstep:
+            return LOCKSTEP_DEADLINE_MS / 1000.0
+        return REALTIME_DEADLINE_FRACTION * self.ts
+
+    def scenario(self) -> Scenario:
+        """The scenario this agent's law is taken from (only agent_law(agent_id) is used)."""
+        from protocol.control.law import ControlGains
+        from protocol.control.scenario import build_scenario
+
+        s = build_scenario(
+            self.graph,
+            None if self.mu is None else list(self.mu),
+            gains=ControlGains(ts=self.ts),
+            estimator=self.estimator,
+            seed=self.seed or 0,
+        )
+        if not 0 <= self.agent_id < s.graph.n_agents:
+            raise ValueError(
+                f"agent id {self.agent_id} outside 0..{s.graph.n_agents - 1} for graph"
+                f" {s.graph.name!r}"
+            )
+        return s
+
+
+@dataclass
+class StepOutcome:
+    """What one control step produced."""
+
+    t: int
+    u: npt.NDArray[np.float64]
+    status: Literal["ok", "hold", "stop"]
+    latency_ms: float | None  # request published → result received
+    compute_ms: float  # measurement received → command ready
+    missed: bool
+
+
+@dataclass
+class AgentMetrics:
+    """Everything the metrics JSON reports."""
+
+    latencies_ms: list[float] = field(default_factory=list)
+    compute_ms: list[float] = field(default_factory=list)
+    measurements: int = 0
+    steps: int = 0
+    missed_deadlines: int = 0
+    skipped_measurements: int = 0
+    repeated_measurements: int = 0
+    registrations: int = 0
+    errors: dict[str, int] = field(default_factory=dict)
+    mu_hat_max_abs_diff_vs_plain: float = 0.0
+    last_t: int | None = None
+
+
+class AgentDaemon:
+    """One agent: key, encrypted controller, plaintext shadow, edge client, sim link."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        config: AgentConfig,
+        *,
+        stop: threading.Event | None = None,
+        rerun: RerunSink | None = None,
+    ) -> None:
+        self.session = session
+        self.config = config
+        self.stop = stop or threading.Event()
+        self.rerun = rerun
+        scenario = config.scenario()
+        self.scenario = scenario
+        self.law = scenario.agent_law(config.agent_id)
+        self.params: ParamSet = get_preset(config.preset)
+        key_seed = None
+        if config.key_file is not None:
+            from agent_client.keyfile import load_or_create
+
+            key_seed = load_or_create(
+                config.key_file, agent_id=config.agent_id, param_set=self.params.name
+            )
+        elif config.seed is not None:
+            log.warning(
+                "agent %d: keys from --seed %d: reproducible, for tests only",
+                config.agent_id,
+                config.seed,
+            )
+        rng = agent_rng(config.agent_id, seed=config.seed, key_seed=key_seed)
+        self.agent = EncryptedAgent(
+            self.law,
+            self.params,
+            mode=config.mode,
+            rng=rng,
+            estimator=scenario.estimator,
+            pool_capacity=config.pool_capacity,
+        )
+        refresh: Callable[[], None] | None = getattr(rng, "refresh", None)
+        if refresh is not None:
+            refresh()  # key and evaluation keys made: from now on, fresh randomness only
+        self.shadow = PlainAgentController(self.law, estimator=scenario.estimator)
+        self.labels = {e.edge: e.label for e in self.law.edges}
+        self.eval_keys = eval_keys_to_wire(self.agent.eval_keys)
+        self.key_set_id = key_set_id(self.eval_keys)
+        self._register_payload = encode(
+            Register(
+                agent_id=config.agent_id,
+                param_set=self.params.name,
+                key_set_id=self.key_set_id,
+                eval_keys=self.eval_keys,
+                edges=tuple(
+                    EdgeSpec(edge=e.label, estimating=e.estimating and scenario.estimator)
+                    for e in self.law.edges
+                ),
+            )
+        )
+        self.edge = EdgeClient(session, config.fleet, config.agent_id)
+        self.metrics = AgentMetrics()
+        self._seq = time.time_ns() // SEQ_CLOCK_NS_PER_SEQ
+        self._last_u = np.zeros(2)
+        self._edge_appeared = threading.Event()
+        self._edge_watch: Any = None
+
+    # -- registration ------------------------------------------------------------------------
+    def register(self, timeout_s: float | None = None) -> RegisterAck:
+        """Register the evaluation keys (bounded retries); RegistrationError on failure."""
+        ack = self.edge.register(
+            self._register_payload,
+            self.key_set_id,
+            timeout_s=self.config.register_timeout_s if timeout_s is None else timeout_s,
+            stop=self.stop,
+        )
+        self.metrics.registrations += 1
+        return ack
+
+    def watch_edges(self) -> None:
+        """Re-register early when an edge (re)appears (liveliness), saving a refused step."""
+        import zenoh
+
+        def on_token(sample: zenoh.Sample) -> None:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._edge_appeared.set()
+
+        self._edge_watch = self.session.liveliness().declare_subscriber(
+            K.edge_alive_pattern(self.config.fleet), on_token
+        )
+
+    def _next_seq(self) -> int:
+        self._seq += 1
+        return self._seq
+
+    def _resync_seq(self) -> None:
+        """Jump the sequence to the clock (the edge saw newer seqs of this key set)."""
+        self._seq = max(self._seq + 1, time.time_ns() // SEQ_CLOCK_NS_PER_SEQ)
+
+    # -- one step ----------------------------------------------------------------------------
+    def step(self, t: int, m: AgentMeasurement, received: float) -> StepOutcome:
+        """Encrypted round trip for measurement t received at ``received`` (perf_counter)."""
+        cfg = self.config
+        deadline = time.monotonic() + max(0.0, cfg.deadline_s - (time.perf_counter() - received))
+        if self._edge_appeared.is_set() and self.metrics.registrations:
+            self._edge_appeared.clear()
+            with contextlib.suppress(RegistrationError):
+                self.register(timeout_s=max(0.0, deadline - time.monotonic()))
+        inputs, private = self.agent.prepare(m)
+        wire_inputs = inputs_to_wire(inputs)
+        latency_ms: float | None = None
+        result: StepResult | None = None
+        for _ in range(MAX_STEP_ATTEMPTS):
+            seq = self._next_seq()
+            payload = encode(
+                StepRequest(
+                    agent_id=cfg.agent_id,
+                    key_set_id=self.key_set_id,
+                    seq=seq,
+                    mode=cfg.mode,
+                    edges=wire_inputs,
+                )
+            )
+            sent = time.perf_counter()
+            reply = self.edge.request(payload, seq, until=deadline, stop=self.stop)
+            if isinstance(reply, StepResult):
+                latency_ms = 1000.0 * (time.perf_counter() - sent)
+                result = reply
+                break
+            if reply is None:
+                break  # deadline (or stop)
+            code = reply.code
+            self.metrics.errors[code.value] = self.metrics.errors.get(code.value, 0) + 1
+            if code in RE_REGISTER_CODES:
+                log.info("step %d: edge says %s; registering again", t, code.value)
+                try:
+                    self.register(timeout_s=max(0.0, deadline - time.monotonic()))
+                except RegistrationError as exc:
+                    log.warning("step %d: re-registration failed: %s", t, exc)
+                    break
+                continue
+            if code in RESYNC_CODES:
+                self._resync_seq()
+                continue
+            log.error("step %d: edge refused the request: %s: %s", t, code.value, reply.message)
+            break
+        compute_ms = 1000.0 * (time.perf_counter() - received)
+        if result is not None and time.monotonic() <= deadline:
+            u = self.agent.finish(outputs_from_wire(result, self.params.name), private)
+            self._after_success(m)
+            self._last_u = u
+            return StepOutcome(t, u, "ok", latency_ms, compute_ms, missed=False)
+        self.metrics.missed_deadlines += 1
+        u = self._last_u if cfg.on_deadline == "hold" else np.zeros(2)
+        log.warning(
+            "step %d: no result within the %.0f ms deadline: %s", t, cfg.deadline_s * 1000,
+            "holding the last command" if cfg.on_deadline == "hold" else "standing still",
+        )  # fmt: skip
+        return StepOutcome(t, u, "hold", latency_ms, compute_ms, missed=True)
+
+    def _after_success(self, m: AgentMeasurement) -> None:
+        """Advance the shadow on the same measurement and track the μ̂ difference."""
+        self.shadow.step(m)
+        enc, plain = self.agent.mu_hat(), self.shadow.mu_hat()
+        diffs = [abs(enc[k] - plain[k]) for k in enc]
+        if diffs:
+            self.metrics.mu_hat_max_abs_diff_vs_plain = max(
+                self.metrics.mu_hat_max_abs_diff_vs_plain, max(diffs)
+            )
+        self.metrics.steps += 1
+
+    def log_step(self, outcome: StepOutcome, m: AgentMeasurement, time_s: float) -> None:
+        """Stream μ̂ (and the shadow's), distance errors, noise and latency to Rerun."""
+        if self.rerun is None or not self.rerun.enabled:
+            return
+        errors = self.law.distance_errors(m)
+        self.rerun.log_agent(
+            outcome.t,
+            time_s,
+            self.config.agent_id,
+            mu_hat={self.labels[k]: v for k, v in self.agent.mu_hat().items()},
+            mu_hat_plain={self.labels[k]: v for k, v in self.shadow.mu_hat().items()},
+            distance_error={self.labels[k]: v for k, v in errors.items()},
+            noise_bits=self.agent.noise_bits_used_max,
+            latency_ms=outcome.latency_ms,
+        )
+
+    # -- metrics ----------------------------------------------------------------------------
+    def summary(self) -> dict[str, Any]:
+        """The metrics JSON."""
+        m = self.metrics
+        lat = m.latencies_ms
+        watch = self.agent.noise_watch
+        return {
+            "agent_id": self.config.agent_id,
+            "agent": self.config.agent_id + 1,
+            "fleet": self.config.fleet,
+            "graph": self.scenario.graph.name,
+            "preset": self.params.name,
+            "mode": self.config.mode,
+            "lockstep": self.config.lockstep,
+            "security_note": self.params.security_note,
+            "key_set_id": self.key_set_id,
+            "measurements": m.measurements,
+            "steps": m.steps,
+            "last_t": m.last_t,
+            "missed_deadlines": m.missed_deadlines,
+            "deadline_ms": self.config.deadline_s * 1000.0,
+            "on_deadline": self.config.on_deadline,
+            "skipped_measurements": m.skipped_measurements,
+            "repeated_measurements": m.repeated_measurements,
+            "registrations": m.registrations,
+            "edge_errors": dict(m.errors),
+            "late_results": self.edge.box.late,
+            "latency_ms_p50": percentile(lat, 50),
+            "latency_ms_p99": percentile(lat, 99),
+            "latency_ms_max": max(lat) if lat else None,
+            "latency_samples_ms": [round(x, 4) for x in lat],
+            "compute_ms_p50": percentile(m.compute_ms, 50),
+            "compute_ms_p99": percentile(m.compute_ms, 99),
+            "mu_hat_final": {self.labels[k]: v for k, v in self.agent.mu_hat().items()},
+            "mu_hat_plain_final": {self.labels[k]: v for k, v in self.shadow.mu_hat().items()},
+            "mu_hat_max_abs_diff_vs_plain": m.mu_hat_max_abs_diff_vs_plain,
+            "decrypt_errors": self.agent.decrypt_errors,
+            "noise_bits_used_max": self.agent.noise_bits_used_max,
+            "noise_bits_budget": math.log2(self.params.L / 2),
+            "predicted_first_wrong_decryption_step": watch.predicted_failure_step(),
+        }
+
+    def write_metrics(self) -> None:
+        """Write the metrics JSON to --metrics-out (atomically), if asked."""
+        path = self.config.metrics_out
+        if path is None:
+            return
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp")
+        tmp.write_text(json.dumps(self.summary(), indent=1, sort_keys=True))
+        tmp.replace(path)
+
+    def close(self) -> None:
+        """Release the edge client, the liveliness watch and the agent's pool."""
+        if self._edge_watch is not None:
+            with contextlib.suppress(Exception):
+                self._edge_watch.undeclare()
+        self.edge.close()
+        self.agent.close()
+
+
+# -- the sim link ------------------------------------------------------------------------------
+
+
+@dataclass
+class _Inbox:
+    """Newest measurement not yet handled, the sim's end-of-run flag."""
+
+    cond: threading.Condition = field(default_factory=threading.Condition)
+    latest: tuple[S.Measurement, float] | None = None
+    done: bool = False
+    rejected: int = 0
+
+
+class SimLink:
+    """The robot's own sensor/actuator wire: measurements in, commands out (``heform-sim/**``)."""
+
+    def __init__(self, session: zenoh.Session, fleet: str, robot: int) -> None:
+        import zenoh
+
+        self.fleet = S.check_fleet(fleet)
+        self.robot = robot
+        self.inbox = _Inbox()
+        self.answered_t: int = -1
+        self._answers: dict[int, bytes] = {}
+        self._answers_lock = threading.Lock()
+        self._cmd_pub = session.declare_publisher(
+            S.command_key(fleet, robot),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
+        self._subs = [
+            session.declare_subscriber(S.measurement_key(fleet, robot), self._on_measurement),
+            session.declare_subscriber(S.status_key(fleet), self._on_status),
+        ]
+
+    def _on_measurement(self, sample: zenoh.Sample) -> None:
+        received = time.perf_counter()
+        try:
+            m = S.decode_as(sample.payload.to_bytes(), S.Measurement)
+            if m.robot != self.robot:
+                raise S.SimMessageError(f"measurement for robot {m.robot}")
+        except S.SimMessageError as exc:
+            with self.inbox.cond:
+                self.inbox.rejected += 1
+            log.warning("rejected a measurement: %s", exc)
+            return
+        with self._answers_lock:
+            answer = self._answers.get(m.t)
+        if answer is not None:
+            self._cmd_pub.put(answer)  # the sim re-sent t: same command, controller not stepped
+            return
+        with self.inbox.cond:
+            newest = self.inbox.latest
+            if m.t > self.answered_t and (newest is None or m.t > newest[0].t):
+                self.inbox.latest = (m, received)
+                self.inbox.cond.notify_all()
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        try:
+            st = S.decode_as(sample.payload.to_bytes(), S.SimStatus)
+        except S.SimMessageError:
+            return
+        if st.done:
+            with self.inbox.cond:
+                self.inbox.done = True
+                self.inbox.cond.notify_all()
+
+    def next_measurement(
+        self, stop: threading.Event, timeout_s: float | None = None
+    ) -> tuple[S.Measurement, float] | None:
+        """The newest unhandled measurement; None on stop, end of run or timeout."""
+        until = None if timeout_s is None else time.monotonic() + timeout_s
+        with self.inbox.cond:
+            while True:
+                item = self.inbox.latest
+                if item is not None:
+                    self.inbox.latest = None
+                    return item
+                if self.inbox.done or stop.is_set():
+                    return None
+                left = POLL_S if until is None else min(POLL_S, until - time.monotonic())
+                if left <= 0:
+                    return None
+                self.inbox.cond.wait(left)
+
+    @property
+    def done(self) -> bool:
+        """The sim announced the end of the run."""
+        with self.inbox.cond:
+            return self.inbox.done
+
+    def send(self, t: int, u: npt.NDArray[np.float64], status: S.CommandStatus) -> None:
+        """Publish the command for step t and remember it for re-sent measurements."""
+        cmd = S.Command(robot=self.robot, t=t, vx=float(u[0]), vy=float(u[1]), status=status)
+        payload = S.encode(cmd)
+        with self._answers_lock:
+            self._answers = {t: payload}  # only the current step can be re-sent
+        with self.inbox.cond:
+            self.answered_t = max(self.answered_t, t)
+        self._cmd_pub.put(payload)
+
+    def leave(self) -> None:
+        """Tell the sim this robot stops (also the acknowledgement of the end of the run)."""
+        t = max(0, self.answered_t)
+        with self._answers_lock:
+            self._answers = {}
+        self._cmd_pub.put(S.encode(S.Command(robot=self.robot, t=t, status="stop")))
+
+    def close(self) -> None:
+        """Undeclare everything."""
+        for entity in (*self._subs, self._cmd_pub):
+            with contextlib.suppress(Exception):
+                entity.undeclare()
+
+
+def run_agent(daemon: AgentDaemon, link: SimLink) -> None:
+    """The control loop: measurement → encrypted step → command, until done or stopped."""
+    cfg = daemon.config
+    last_t: int | None = None
+    while not daemon.stop.is_set():
+        item = link.next_measurement(daemon.stop)
+        if item is None:
+            if link.done or daemon.stop.is_set():
+                break
+            continue
+        msg, received = item
+        daemon.metrics.measurements += 1
+        if last_t is not None and msg.t > last_t + 1:
+            daemon.metrics.skipped_measurements += msg.t - last_t - 1
+        last_t = msg.t
+        try:
+            m = msg.to_agent_measurement()
+            outcome = daemon.step(msg.t, m, received)
+        except ProtocolError as exc:
+            log.error("step %d failed: %s", msg.t, exc)
+            outcome = StepOutcome(msg.t, np.zeros(2), "hold", None, 0.0, missed=True)
+            daemon.metrics.missed_deadlines += 1
+        link.send(outcome.t, outcome.u, outcome.status)
+        if outcome.latency_ms is not None and not outcome.missed:
+            daemon.metrics.latencies_ms.append(outcome.latency_ms)
+        daemon.metrics.compute_ms.append(outcome.compute_ms)
+        daemon.metrics.last_t = outcome.t
+        daemon.log_step(outcome, m, msg.time_s)
+    if link.done:
+        log.info("the sim ended the run after step %s", last_t)
+    link.leave()
+    if cfg.lockstep and daemon.metrics.missed_deadlines:
+        log.warning("%d missed deadlines in lockstep", daemon.metrics.missed_deadlines)

@@ -1,0 +1,708 @@
+"""The edge daemon: serves every agent's encrypted control law over Zenoh, holding no key.
+
+Intake: subscribers on ``heform/{fleet}/agent/*/register`` and ``…/step``. Zenoh runs one
+subscriber's callbacks serially, so a callback only copies the payload into a bounded queue;
+``workers`` dispatcher threads take tasks from it, so one heavy agent never stalls the others.
+With ``pool="process"`` each dispatcher thread drives one worker *process* (decoding and
+evaluation are numpy-bound but hold the GIL for many small operations, so processes scale
+across cores; threads avoid the copies and win when requests are few or large).
+
+State: a bounded LRU of registrations (EvalKeys per (agent, key set)) and the newest sequence
+number per key set — nothing an agent cannot restore by registering again (a step naming an
+unknown key set is answered UNKNOWN_KEY_SET). Every refused request gets a typed ErrorMessage
+on ``…/error``. Results go out with congestion control BLOCK and reliable reliability: a result
+is never silently dropped. The edge announces itself with a liveliness token and publishes an
+EdgeStatus periodically.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import multiprocessing as mp
+import queue
+import threading
+import time
+from collections import OrderedDict, deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Final, Literal
+
+from edge_server.cache import RegistrationCache
+from protocol import keys as K
+from protocol.codec import decode, encode, error_reply
+from protocol.control import dataflow as df
+from protocol.messages import (
+    EVAL_KEY_ORDER,
+    EdgeOutput,
+    EdgeStatus,
+    ErrorMessage,
+    Register,
+    RegisterAck,
+    StepRequest,
+    StepResult,
+)
+from protocol.wire import (
+    CiphertextBlock,
+    ErrorCode,
+    ProtocolError,
+    block_from_ciphertext,
+    ciphertext_from_block,
+    context_for,
+)
+
+if TYPE_CHECKING:
+    import zenoh
+
+log = logging.getLogger("heform.edge")
+
+PoolKind = Literal["thread", "process"]
+
+DEFAULT_FLEET: Final[str] = "default"
+DEFAULT_EDGE_ID: Final[str] = "edge-1"
+DEFAULT_WORKERS: Final[int] = 2
+DEFAULT_CACHE_SIZE: Final[int] = 256
+DEFAULT_STATUS_PERIOD_S: Final[float] = 1.0
+# Beyond this many waiting tasks the edge refuses new ones instead of growing without bound.
+MAX_QUEUE: Final[int] = 4096
+# Shutdown: how long in-flight and queued work may take before the rest is refused.
+DEFAULT_DRAIN_S: Final[float] = 5.0
+# Per-step metrics kept for percentiles (a ring buffer; older samples fall out).
+METRICS_WINDOW: Final[int] = 100_000
+# Log a one-line load summary this often (seconds).
+SUMMARY_PERIOD_S: Final[float] = 10.0
+
+
+# -- wire <-> ciphertext objects ---------------------------------------------------------------
+
+
+def eval_keys_from_wire(reg: Register) -> df.EvalKeys:
+    """The four Enc2 gain keys of a Register as ciphertext objects (entries checked < q)."""
+    blocks = {name: getattr(reg.eval_keys, name) for name in EVAL_KEY_ORDER}
+    return df.EvalKeys(
+        **{n: ciphertext_from_block(b, reg.param_set, "enc2", ()) for n, b in blocks.items()}
+    )
+
+
+def _enc(block: CiphertextBlock, ps: str, shape: tuple[int, ...] = ()) -> Any:
+    """An Enc ciphertext of the expected parameter set and message shape."""
+    return ciphertext_from_block(block, ps, "enc", shape)
+
+
+def inputs_from_wire(req: StepRequest, param_set: str) -> list[df.EdgeInput]:
+    """The step's per-edge ciphertexts as the evaluator's input objects."""
+    out: list[df.EdgeInput] = []
+    for e in req.edges:
+        est = None
+        if e.estimator is not None:
+            s = e.estimator
+            est = df.EstimatorInput(
+                y=_enc(s.y, param_set), mu=_enc(s.mu, param_set), xi=_enc(s.xi, param_set)
+            )
+        out.append(
+            df.EdgeInput(
+                edge=e.edge,
+                z=ciphertext_from_block(e.z, param_set, "enc2", (2,)),  # type: ignore[arg-type]
+                z_inv=ciphertext_from_block(e.z_inv, param_set, "enc2", ()),  # type: ignore[arg-type]
+                e=_enc(e.e, param_set),
+                estimator=est,
+            )
+        )
+    return out
+
+
+def outputs_to_wire(outputs: list[df.EdgeOutput]) -> tuple[EdgeOutput, ...]:
+    """The evaluator's result ciphertexts as wire models."""
+    return tuple(
+        EdgeOutput(
+            edge=o.edge,
+            gradient=block_from_ciphertext(o.gradient),
+            compensation=None if o.compensation is None else block_from_ciphertext(o.compensation),
+            xi_next=None if o.xi_next is None else block_from_ciphertext(o.xi_next),
+        )
+        for o in outputs
+    )
+
+
+def check_step_against(req: StepRequest, edges: dict[str, bool]) -> None:
+    """The step names exactly the registered edges, estimator inputs only where estimating."""
+    labels = [e.edge for e in req.edges]
+    if sorted(labels) != sorted(edges):
+        raise ProtocolError(
+            ErrorCode.MALFORMED,
+            f"step edges {sorted(labels)} differ from the registered {sorted(edges)}",
+            seq=req.seq,
+            agent_id=req.agent_id,
+        )
+    for e in req.edges:
+        if e.estimator is not None and not edges[e.edge]:
+            raise ProtocolError(
+                ErrorCode.MALFORMED,
+                f"estimator inputs on edge {e.edge}, which was registered as not estimating",
+                seq=req.seq,
+                agent_id=req.agent_id,
+            )
+
+
+def compute_result(
+    req: StepRequest, keys: df.EvalKeys, param_set: str, edge_id: str
+) -> StepResult:
+    """The pure edge step: ciphertexts in, result ciphertexts out (no key, no plaintext)."""
+    from edge_server.evaluate import evaluate_step
+
+    ctx = context_for(param_set)
+    inputs = inputs_from_wire(req, param_set)
+    t0 = time.perf_counter()
+    outputs = evaluate_step(ctx, keys, inputs)
+    eval_ms = 1000.0 * (time.perf_counter() - t0)
+    return StepResult(
+        agent_id=req.agent_id,
+        seq=req.seq,
+        edge_id=edge_id,
+        eval_ms=eval_ms,
+        edges=outputs_to_wire(outputs),
+    )
+
+
+# -- workers -----------------------------------------------------------------------------------
+
+
+@dataclass
+class Registration:
+    """What the edge keeps per (agent, key set): the Register bytes and the decoded keys."""
+
+    agent_id: int
+    key_set_id: str
+    param_set: str
+    edges: dict[str, bool]
+    raw: bytes
+    keys: df.EvalKeys
+
+
+@dataclass
+class Task:
+    """One request handed from a subscriber callback to a dispatcher thread."""
+
+    kind: Literal["register", "step"]
+    agent_id: int  # from the key expression: the identity the router's ACL vouches for
+    payload: bytes
+    received: float = field(default_factory=time.perf_counter)
+
+
+class InlineWorker:
+    """Evaluate in the dispatcher thread itself."""
+
+    def __init__(self, edge_id: str) -> None:
+        self.edge_id = edge_id
+
+    def step(self, reg: Registration, req: StepRequest, payload: bytes) -> bytes:
+        """Encoded StepResult for a checked request."""
+        return encode(compute_result(req, reg.keys, reg.param_set, self.edge_id))
+
+    def close(self) -> None:
+        """Nothing to release."""
+
+
+def _process_main(conn: Any, edge_id: str, cache_size: int) -> None:
+    """Worker process: (key set, Register bytes or None, step bytes) in → result bytes out."""
+    import signal
+
+    # The parent handles SIGINT/SIGTERM and stops workers through the pipe.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    keys: OrderedDict[str, tuple[df.EvalKeys, str]] = OrderedDict()
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):
+            return
+        if msg is None:
+            return
+        ksid, reg_raw, payload = msg
+        try:
+            if reg_raw is not None:
+                reg = decode(reg_raw, Register)
+                keys[ksid] = (eval_keys_from_wire(reg), reg.param_set)
+                while len(keys) > cache_size:
+                    keys.popitem(last=False)
+            entry = keys.get(ksid)
+            if entry is None:
+                conn.send(("need_keys", None))
+                continue
+            keys.move_to_end(ksid)
+            req = decode(payload, StepRequest, check_entries=False)
+            result = compute_result(req, entry[0], entry[1], edge_id)
+            conn.send(("ok", encode(result)))
+        except ProtocolError as exc:
+            conn.send(("error", (exc.code.value, exc.message)))
+        except Exception as exc:  # report, never die: the parent answers INTERNAL
+            text = f"internal error ({type(exc).__name__})"
+            conn.send(("error", (ErrorCode.INTERNAL.value, text)))
+
+
+class ProcessWorker:
+    """One worker process behind a pipe; remembers which key sets it holds."""
+
+    def __init__(self, edge_id: str, cache_size: int) -> None:
+        ctx = mp.get_context("spawn")  # fork would copy zenoh's threads into the child
+        self._conn, child = ctx.Pipe()
+        self.cache_size = cache_size
+        self.proc = ctx.Process(
+            target=_process_main, args=(child, edge_id, cache_size), daemon=True
+        )
+        self.proc.start()
+        child.close()
+        self._held: OrderedDict[str, None] = OrderedDict()
+
+    def step(self, reg: Registration, req: StepRequest, payload: bytes) -> bytes:
+        """Encoded StepResult, sending the Register along when the worker lacks the keys."""
+        for attempt in range(2):
+            send_keys = attempt > 0 or reg.key_set_id not in self._held
+            self._conn.send((reg.key_set_id, reg.raw if send_keys else None, payload))
+            status, value = self._conn.recv()
+            if status == "need_keys":
+                self._held.pop(reg.key_set_id, None)
+                continue
+            self._held[reg.key_set_id] = None
+            self._held.move_to_end(reg.key_set_id)
+            while len(self._held) > self.cache_size:
+                self._held.popitem(last=False)
+            if status == "ok":
+                return value
+            code, message = value
+            raise ProtocolError(ErrorCode(code), message, seq=req.seq, agent_id=req.agent_id)
+        raise ProtocolError(ErrorCode.INTERNAL, "worker lost the keys", seq=req.seq)
+
+    def close(self) -> None:
+        """Stop the worker process."""
+        with contextlib.suppress(OSError, BrokenPipeError):
+            self._conn.send(None)
+        self.proc.join(timeout=5.0)
+        if self.proc.is_alive():
+            self.proc.kill()
+            self.proc.join()
+        self._conn.close()
+
+
+# -- metrics -------------------------------------------------------------------------------
+
+
+@dataclass
+class EdgeMetrics:
+    """Counters and per-step samples (evaluation time, time in the edge, queue depth)."""
+
+    served: int = 0
+    registrations: int = 0
+    errors: dict[str, int] = field(default_factory=dict)
+    eval_ms: deque[float] = field(default_factory=lambda: deque(maxlen=METRICS_WINDOW))
+    service_ms: deque[float] = field(default_factory=lambda: deque(maxlen=METRICS_WINDOW))
+    queue_depth_max: int = 0
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def error(self, code: str) -> None:
+        """Count one error reply."""
+        with self.lock:
+            self.errors[code] = self.errors.get(code, 0) + 1
+
+    @property
+    def error_total(self) -> int:
+        """All error replies sent."""
+        with self.lock:
+            return sum(self.errors.values())
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready figures."""
+        with self.lock:
+            ev, sv = list(self.eval_ms), list(self.service_ms)
+            return {
+                "served": self.served,
+                "registrations": self.registrations,
+                "errors": dict(self.errors),
+                "eval_ms_p50": percentile(ev, 50),
+                "eval_ms_p99": percentile(ev, 99),
+                "service_ms_p50": percentile(sv, 50),
+                "service_ms_p99": percentile(sv, 99),
+                "queue_depth_max": self.queue_depth_max,
+            }
+
+
+def percentile(values: list[float], q: float) -> float | None:
+    """The q-th percentile (nearest rank on sorted samples), None for no samples."""
+    if not values:
+        return None
+    s = sorted(values)
+    rank = max(0, min(len(s) - 1, round(q / 100.0 * (len(s) - 1))))
+    return float(s[rank])
+
+
+# -- the daemon --------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EdgeConfig:
+    """Settings of one edge daemon."""
+
+    fleet: str = DEFAULT_FLEET
+    edge_id: str = DEFAULT_EDGE_ID
+    workers: int = DEFAULT_WORKERS
+    cache_size: int = DEFAULT_CACHE_SIZE
+    pool: PoolKind = "thread"
+    status_period_s: float = DEFAULT_STATUS_PERIOD_S
+    drain_s: float = DEFAULT_DRAIN_S
+    metrics_out: Path | None = None
+
+
+class EdgeDaemon:
+    """Subscribers, dispatcher threads, publishers, liveliness token and status of one edge."""
+
+    def __init__(self, session: zenoh.Session, config: EdgeConfig) -> None:
+        K.validate_fleet(config.fleet)
+        K.validate_edge_id(config.edge_id)
+        if config.workers < 1:
+            raise ValueError(f"workers must be >= 1, got {config.workers}")
+        self.session = session
+        self.config = config
+        self.cache: RegistrationCache[Registration] = RegistrationCache(config.cache_size)
+        self.metrics = EdgeMetrics()
+        self._queue: queue.Queue[Task | None] = queue.Queue()
+        self._accepting = threading.Event()
+        self._stopped = threading.Event()
+        self._publishers: dict[str, Any] = {}
+        self._pub_lock = threading.Lock()
+        self._threads: list[threading.Thread] = []
+        self._workers: list[InlineWorker | ProcessWorker] = []
+        self._subscribers: list[Any] = []
+        self._token: Any = None
+        self._started = time.monotonic()
+        self._in_flight = 0
+        self._in_flight_lock = threading.Lock()
+
+    # -- lifecycle -----------------------------------------------------------------------
+    def start(self) -> None:
+        """Workers first, then intake, then the liveliness token (ready means ready)."""
+        cfg = self.config
+        for i in range(cfg.workers):
+            worker: InlineWorker | ProcessWorker = (
+                ProcessWorker(cfg.edge_id, cfg.cache_size)
+                if cfg.pool == "process"
+                else InlineWorker(cfg.edge_id)
+            )
+            self._workers.append(worker)
+            t = threading.Thread(target=self._dispatch, args=(worker,), name=f"edge-w{i}")
+            t.start()
+            self._threads.append(t)
+        self._accepting.set()
+        self._subscribers = [
+            self.session.declare_subscriber(K.register_pattern(cfg.fleet), self._on_register),
+            self.session.declare_subscriber(K.step_pattern(cfg.fleet), self._on_step),
+        ]
+        self._token = self.session.liveliness().declare_token(
+            K.edge_alive_key(cfg.fleet, cfg.edge_id)
+        )
+        status = threading.Thread(target=self._status_loop, name="edge-status", daemon=True)
+        status.start()
+        log.info(
+            "edge %s serving fleet %r: %d %s worker(s), cache %d key sets",
+            cfg.edge_id,
+            cfg.fleet,
+            cfg.workers,
+            cfg.pool,
+            cfg.cache_size,
+        )
+
+    def stop(self) -> None:
+        """Stop intake, drain queued work for up to drain_s, refuse the rest, release all."""
+        if self._stopped.is_set():
+            return
+        self._accepting.clear()
+        for sub in self._subscribers:
+            with contextlib.suppress(Exception):
+                sub.undeclare()
+        deadline = time.monotonic() + self.config.drain_s
+        while (self._queue.qsize() or self._busy()) and time.monotonic() < deadline:
+            time.sleep(0.01)  # bounded drain: the workers are finishing real work
+        self._stopped.set()
+        refused = 0
+        while True:
+            try:
+                task = self._queue.get_nowait()
+            except queue.Empty:
+                break
+            if task is not None:
+                refused += 1
+                self._reply_error(
+                    task.agent_id, ProtocolError(ErrorCode.INTERNAL, "edge shutting down")
+                )
+        for _ in self._threads:
+            self._queue.put(None)
+        for t in self._threads:
+            t.join(timeout=self.config.drain_s)
+        for w in self._workers:
+            w.close()
+        self.publish_status()
+        if self._token is not None:
+            with contextlib.suppress(Exception):
+                self._token.undeclare()
+        with self._pub_lock:
+            for pub in self._publishers.values():
+                with contextlib.suppress(Exception):
+                    pub.undeclare()
+            self._publishers.clear()
+        summary = self.metrics.summary()
+        log.info("edge %s stopped (%d queued refused): %s", self.config.edge_id, refused, summary)
+        if self.config.metrics_out is not None:
+            self.config.metrics_out.write_text(json.dumps(summary, indent=1, sort_keys=True))
+
+    def _busy(self) -> bool:
+        with self._in_flight_lock:
+            return self._in_flight > 0
+
+    # -- intake (zenoh callback threads: copy and hand off, nothing else) -----------------------
+    def _enqueue(self, kind: Literal["register", "step"], sample: zenoh.Sample) -> None:
+        if not self._accepting.is_set():
+            return
+        try:
+            agent_id = K.parse_agent_key(str(sample.key_expr), self.config.fleet).agent_id
+        except ProtocolError as exc:
+            log.warning("ignoring sample on %s: %s", sample.key_expr, exc.message)
+            return
+        task = Task(kind, agent_id, sample.payload.to_bytes())
+        depth = self._queue.qsize()
+        if depth >= MAX_QUEUE:
+            self._reply_error(agent_id, ProtocolError(ErrorCode.INTERNAL, "edge overloaded"))
+            return
+        self._queue.put(task)
+        with self.metrics.lock:
+            self.metrics.queue_depth_max = max(self.metrics.queue_depth_max, depth + 1)
+
+    def _on_register(self, sample: zenoh.Sample) -> None:
+        self._enqueue("register", sample)
+
+    def _on_step(self, sample: zenoh.Sample) -> None:
+        self._enqueue("step", sample)
+
+    # -- dispatch --------------------------------------------------------------------------
+    def _dispatch(self, worker: InlineWorker | ProcessWorker) -> None:
+        while True:
+            task = self._queue.get()
+            if task is None:
+                return
+            if self._stopped.is_set():
+                self._reply_error(
+                    task.agent_id, ProtocolError(ErrorCode.INTERNAL, "edge shutting down")
+                )
+                continue
+            with self._in_flight_lock:
+                self._in_flight += 1
+            try:
+                if task.kind == "register":
+                    self._handle_register(task)
+                else:
+                    self._handle_step(task, worker)
+            except ProtocolError as exc:
+                self._reply_error(task.agent_id, exc)
+            except Exception as exc:
+                log.exception("internal error serving agent %d", task.agent_id)
+                self._reply_error(task.agent_id, exc)
+            finally:
+                with self._in_flight_lock:
+                    self._in_flight -= 1
+
+    def _handle_register(self, task: Task) -> None:
+        reg = decode(task.payload, Register)
+        if reg.agent_id != task.agent_id:
+            raise ProtocolError(
+                ErrorCode.MALFORMED,
+                f"register for agent {reg.agent_id} published on agent {task.agent_id}'s key",
+                agent_id=task.agent_id,
+            )
+        record = Registration(
+            agent_id=reg.agent_id,
+            key_set_id=reg.key_set_id,
+            param_set=reg.param_set,
+            edges={e.edge: e.estimating for e in reg.edges},
+            raw=task.payload,
+            keys=eval_keys_from_wire(reg),
+        )
+        key = (reg.agent_id, reg.key_set_id)
+        new = self.cache.put(key, record)
+        dropped = self.cache.discard_agent(reg.agent_id, keep=key)
+        with self.metrics.lock:
+            self.metrics.registrations += 1
+        log.info(
+            "agent %d registered key set %s… (%s, %d edges%s%s)",
+            reg.agent_id,
+            reg.key_set_id[:12],
+            reg.param_set,
+            len(reg.edges),
+            "" if new else ", again",
+            f", replacing {dropped} old key set(s)" if dropped else "",
+        )
+        ack = RegisterAck(
+            agent_id=reg.agent_id, key_set_id=reg.key_set_id, edge_id=self.config.edge_id
+        )
+        self._publish(K.register_ack_key(self.config.fleet, reg.agent_id), encode(ack))
+
+    def _handle_step(self, task: Task, worker: InlineWorker | ProcessWorker) -> None:
+        depth = self._queue.qsize()
+        # Entries are checked against q while converting to ciphertexts (in the worker).
+        req = decode(task.payload, StepRequest, check_entries=False)
+        if req.agent_id != task.agent_id:
+            raise ProtocolError(
+                ErrorCode.MALFORMED,
+                f"step for agent {req.agent_id} published on agent {task.agent_id}'s key",
+                seq=req.seq,
+                agent_id=task.agent_id,
+            )
+        key = (req.agent_id, req.key_set_id)
+        reg = self.cache.get(key)
+        if reg is None:
+            raise ProtocolError(
+                ErrorCode.UNKNOWN_KEY_SET,
+                f"key set {req.key_set_id[:12]}… is not cached here: register again",
+                seq=req.seq,
+                agent_id=req.agent_id,
+            )
+        check_step_against(req, reg.edges)
+        verdict = self.cache.check_seq(key, req.seq)
+        if verdict == "duplicate":
+            raise ProtocolError(
+                ErrorCode.DUPLICATE_SEQ,
+                f"seq {req.seq} already answered",
+                seq=req.seq,
+                agent_id=req.agent_id,
+            )
+        if verdict == "stale":
+            raise ProtocolError(
+                ErrorCode.STALE_SEQ,
+                f"seq {req.seq} is older than the newest answered",
+                seq=req.seq,
+                agent_id=req.agent_id,
+            )
+        if verdict == "unknown":  # evicted between get and check: same answer as a miss
+            raise ProtocolError(
+                ErrorCode.UNKNOWN_KEY_SET, "key set evicted: register again", seq=req.seq
+            )
+        data = worker.step(reg, req, task.payload)
+        self._publish(K.result_key(self.config.fleet, req.agent_id), data)
+        service_ms = 1000.0 * (time.perf_counter() - task.received)
+        eval_ms = _eval_ms(data)
+        with self.metrics.lock:
+            self.metrics.served += 1
+            self.metrics.eval_ms.append(eval_ms)
+            self.metrics.service_ms.append(service_ms)
+        log.debug(
+            "agent %d seq %d: eval %.2f ms, in edge %.2f ms, queue depth %d",
+            req.agent_id,
+            req.seq,
+            eval_ms,
+            service_ms,
+            depth,
+        )
+
+    # -- output ------------------------------------------------------------------------------
+    def _publisher(self, key: str) -> Any:
+        """A declared publisher per key: BLOCK congestion control, reliable delivery."""
+        import zenoh
+
+        with self._pub_lock:
+            pub = self._publishers.get(key)
+            if pub is None:
+                pub = self.session.declare_publisher(
+                    key,
+                    congestion_control=zenoh.CongestionControl.BLOCK,
+                    reliability=zenoh.Reliability.RELIABLE,
+                )
+                self._publishers[key] = pub
+            return pub
+
+    def _publish(self, key: str, data: bytes) -> None:
+        self._publisher(key).put(data)
+
+    def _reply_error(self, agent_id: int, exc: BaseException) -> None:
+        """Send the typed ErrorMessage for a refused request (never raises)."""
+        msg: ErrorMessage = error_reply(exc, agent_id=agent_id)
+        self.metrics.error(msg.code.value)
+        log.info(
+            "agent %d: %s%s: %s",
+            agent_id,
+            msg.code.value,
+            "" if msg.seq is None else f" (seq {msg.seq})",
+            msg.message,
+        )
+        try:
+            self._publish(K.error_key(self.config.fleet, agent_id), encode(msg))
+        except Exception:
+            log.exception("could not publish an error reply to agent %d", agent_id)
+
+    # -- status --------------------------------------------------------------------------------
+    def status(self) -> EdgeStatus:
+        """The current EdgeStatus."""
+        return EdgeStatus(
+            edge_id=self.config.edge_id,
+            uptime_s=time.monotonic() - self._started,
+            agents_cached=len(self.cache.agents()),
+            cache_capacity=self.config.cache_size,
+            queue_depth=self._queue.qsize(),
+            served=self.metrics.served,
+            errors=self.metrics.error_total,
+            workers=self.config.workers,
+        )
+
+    def publish_status(self) -> None:
+        """Publish one EdgeStatus (best effort: status is advisory)."""
+        try:
+            key = K.edge_status_key(self.config.fleet, self.config.edge_id)
+            self._publish(key, encode(self.status()))
+        except Exception as exc:
+            log.debug("status not published: %s", exc)
+
+    def _status_loop(self) -> None:
+        last_summary = time.monotonic()
+        while not self._stopped.wait(self.config.status_period_s):
+            self.publish_status()
+            if time.monotonic() - last_summary >= SUMMARY_PERIOD_S:
+                last_summary = time.monotonic()
+                s = self.metrics.summary()
+                log.info(
+                    "served %d, errors %s, eval p50/p99 %s/%s ms, max queue depth %d",
+                    s["served"],
+                    s["errors"] or 0,
+                    _fmt(s["eval_ms_p50"]),
+                    _fmt(s["eval_ms_p99"]),
+                    s["queue_depth_max"],
+                )
+
+
+def _fmt(x: float | None) -> str:
+    return "-" if x is None else f"{x:.2f}"
+
+
+def _eval_ms(result_bytes: bytes) -> float:
+    """eval_ms of an encoded StepResult without decoding its ciphertexts."""
+    import msgpack
+
+    try:
+        return float(msgpack.unpackb(result_bytes, raw=False)["eval_ms"])
+    except Exception:
+        return float("nan")
+
+
+def run_edge(
+    session: zenoh.Session,
+    config: EdgeConfig,
+    stop: threading.Event,
+    on_ready: Callable[[EdgeDaemon], None] | None = None,
+) -> EdgeDaemon:
+    """Start an edge on ``session``, serve until ``stop`` is set, then shut it down."""
+    daemon = EdgeDaemon(session, config)
+    daemon.start()
+    try:
+        if on_ready is not None:
+            on_ready(daemon)
+        stop.wait()
+    finally:
+        daemon.stop()
+    return daemon

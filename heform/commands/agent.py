@@ -1,0 +1,178 @@
+"""``heform agent``: one robot's controller; holds its key, asks the edge, drives the robot."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import threading
+from pathlib import Path
+from typing import Final
+
+NAME: Final[str] = "agent"
+HELP: Final[str] = "Run one agent: encrypt, ask the edge over Zenoh, decrypt, command the robot."
+
+EXIT_CONFIG: Final[int] = 2
+EXIT_REGISTER: Final[int] = 3
+
+log = logging.getLogger("heform.agent")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Register the agent flags (plus the shared zenoh and rerun flags)."""
+    from heform.rerun_sink import add_rerun_arguments
+    from heform.zenoh_config import add_zenoh_arguments
+
+    parser.add_argument(
+        "--id", type=int, required=True, metavar="I",
+        help="robot index, 0-based as on the wire (the paper's agent 1 is --id 0)",
+    )  # fmt: skip
+    parser.add_argument("--fleet", default="default", help="fleet name (default: default)")
+    parser.add_argument(
+        "--graph", default="triangle", metavar="NAME",
+        help="formation graph: triangle, square-diagonal, hexagon or rigid:N (default triangle)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--preset", default="paper", metavar="NAME",
+        help="LWE parameter preset (default paper)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--mode", choices=("evolve", "refresh"), default="evolve",
+        help="estimator state: evolve in ciphertext, or refresh (re-encrypt) every step",
+    )  # fmt: skip
+    parser.add_argument(
+        "--mu", action="append", default=None, metavar="TAIL-HEAD=VALUE[@AGENT]",
+        help="distance mismatch as for heform simulate (1-based agents; default the paper's)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--no-estimator", action="store_true", help="switch the mismatch estimators off"
+    )
+    parser.add_argument(
+        "--on-deadline", choices=("hold", "stop"), default="hold",
+        help="a late or lost result: hold the last command, or stand still (default hold)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--deadline-ms", type=float, default=None, metavar="X",
+        help="measurement-to-command deadline (default 0.9·Ts real time, 5000 lockstep)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--lockstep", action="store_true", help="the world waits for every command (lockstep)"
+    )
+    parser.add_argument(
+        "--ts", type=float, default=0.1, metavar="S", help="sampling period (default 0.1)"
+    )
+    parser.add_argument(
+        "--key-file", type=Path, default=None, metavar="PATH",
+        help="keep the key seed in PATH (created 0600; refused if group/others can access it)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--seed", type=int, default=None, metavar="S",
+        help="derive keys from a seed (reproducible, as heform simulate --seed; tests only)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--register-timeout", type=float, default=30.0, metavar="S",
+        help="give up if no edge acknowledges the registration within S seconds (default 30)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--pool-capacity", type=int, default=0, metavar="N",
+        help="precompute N Enc2 zero blocks in a background thread (default 0: off)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--metrics-out", type=Path, default=None, metavar="FILE",
+        help="write the agent's metrics JSON here on exit",
+    )  # fmt: skip
+    parser.add_argument("--log-level", default="INFO", metavar="LEVEL", help="default INFO")
+    add_rerun_arguments(parser)
+    add_zenoh_arguments(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Generate the key, register, run the control loop, write metrics on exit."""
+    from agent_client.daemon import AgentConfig, AgentDaemon, RegistrationError, SimLink, run_agent
+    from agent_client.keyfile import KeyFileError
+    from heform.rerun_sink import (
+        APP_ID,
+        RerunModeError,
+        agent_process,
+        mode_from_args,
+        open_recording,
+    )
+    from heform.supervisor import install_stop_handlers, setup_logging
+    from heform.zenoh_config import ZenohConfigError, ZenohOptions, open_session
+    from protocol.control.graphs import GraphError
+    from protocol.control.scenario import ScenarioError
+    from protocol.crypto.errors import CryptoError
+
+    setup_logging(args.log_level, f"agent[{args.id}]")
+    stop = threading.Event()
+    install_stop_handlers(stop, log)
+    try:
+        config = AgentConfig(
+            agent_id=args.id,
+            fleet=args.fleet,
+            graph=args.graph,
+            mu=None if args.mu is None else tuple(args.mu),
+            preset=args.preset,
+            mode=args.mode,
+            estimator=not args.no_estimator,
+            on_deadline=args.on_deadline,
+            deadline_ms=args.deadline_ms,
+            lockstep=args.lockstep,
+            ts=args.ts,
+            seed=args.seed,
+            key_file=args.key_file,
+            register_timeout_s=args.register_timeout,
+            pool_capacity=args.pool_capacity,
+            metrics_out=args.metrics_out,
+        )
+        config.scenario()  # refuse a bad graph / mismatch / id before opening anything
+        mode = mode_from_args(args)
+    except (GraphError, ScenarioError, RerunModeError, CryptoError, ValueError) as exc:
+        print(f"heform agent: error: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    try:
+        session = open_session(ZenohOptions.from_args(args), "client", stop=stop)
+    except ZenohConfigError as exc:
+        print(f"heform agent: error: {exc}", file=sys.stderr)
+        return 1
+    with (
+        session,
+        open_recording(
+            APP_ID, args.rerun_recording_id, mode, process=agent_process(args.id), announce=False
+        ) as sink,
+    ):
+        try:
+            daemon = AgentDaemon(session, config, stop=stop, rerun=sink)
+        except (KeyFileError, CryptoError, ValueError) as exc:
+            print(f"heform agent: error: {exc}", file=sys.stderr)
+            return EXIT_CONFIG
+        log.warning("parameter set %s: %s", daemon.params.name, daemon.params.security_note)
+        link = SimLink(session, config.fleet, config.agent_id)
+        try:
+            daemon.watch_edges()
+            daemon.register()
+            run_agent(daemon, link)
+        except RegistrationError as exc:
+            log.error("%s", exc)
+            daemon.write_metrics()
+            return EXIT_REGISTER
+        finally:
+            link.close()
+            daemon.close()
+        daemon.write_metrics()
+        s = daemon.summary()
+        log.info(
+            "done: %d steps, %d missed deadlines, latency p50/p99 %s/%s ms, mu_hat %s,"
+            " decrypt errors %d",
+            s["steps"],
+            s["missed_deadlines"],
+            _fmt(s["latency_ms_p50"]),
+            _fmt(s["latency_ms_p99"]),
+            {k: round(v, 6) for k, v in s["mu_hat_final"].items()},
+            s["decrypt_errors"],
+        )
+    return 0
+
+
+def _fmt(x: float | None) -> str:
+    return "-" if x is None else f"{x:.2f}"

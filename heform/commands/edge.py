@@ -1,0 +1,97 @@
+"""``heform edge``: the untrusted edge server (evaluates every agent's law on ciphertexts)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import threading
+from pathlib import Path
+from typing import Final
+
+NAME: Final[str] = "edge"
+HELP: Final[str] = "Run the edge server: evaluate agents' encrypted control laws over Zenoh."
+
+# Flag defaults (the daemon's EdgeConfig uses the same values; kept here so that building the
+# CLI parser does not import the protocol stack).
+DEFAULT_FLEET: Final[str] = "default"
+DEFAULT_EDGE_ID: Final[str] = "edge-1"
+DEFAULT_WORKERS: Final[int] = 2
+DEFAULT_CACHE_SIZE: Final[int] = 256
+DEFAULT_STATUS_PERIOD_S: Final[float] = 1.0
+
+log = logging.getLogger("heform.edge")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Register the edge flags."""
+    from heform.zenoh_config import add_zenoh_arguments
+
+    parser.add_argument(
+        "--fleet", default=DEFAULT_FLEET, help=f"fleet name (default {DEFAULT_FLEET})"
+    )
+    parser.add_argument(
+        "--edge-id", default=DEFAULT_EDGE_ID, metavar="ID",
+        help=f"this edge's id in key expressions (default {DEFAULT_EDGE_ID})",
+    )  # fmt: skip
+    parser.add_argument(
+        "--workers", type=int, default=DEFAULT_WORKERS, metavar="W",
+        help=f"parallel evaluations (default {DEFAULT_WORKERS})",
+    )  # fmt: skip
+    parser.add_argument(
+        "--pool", choices=("thread", "process"), default="thread",
+        help="worker threads, or one worker process per worker (default thread)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--cache-size", type=int, default=DEFAULT_CACHE_SIZE, metavar="C",
+        help=f"registrations (key sets) kept, LRU (default {DEFAULT_CACHE_SIZE})",
+    )  # fmt: skip
+    parser.add_argument(
+        "--status-period", type=float, default=DEFAULT_STATUS_PERIOD_S, metavar="S",
+        help=f"seconds between EdgeStatus messages (default {DEFAULT_STATUS_PERIOD_S:g})",
+    )  # fmt: skip
+    parser.add_argument(
+        "--metrics-out", type=Path, default=None, metavar="FILE",
+        help="write the edge's metrics JSON here on exit",
+    )  # fmt: skip
+    parser.add_argument("--log-level", default="INFO", metavar="LEVEL", help="default INFO")
+    add_zenoh_arguments(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Open a client session, serve until SIGINT/SIGTERM, drain and exit 0."""
+    from edge_server.daemon import EdgeConfig, run_edge
+    from heform.supervisor import install_stop_handlers, setup_logging
+    from heform.zenoh_config import ZenohConfigError, ZenohOptions, open_session
+    from protocol.wire import ProtocolError
+
+    setup_logging(args.log_level, f"edge[{args.edge_id}]")
+    stop = threading.Event()
+    install_stop_handlers(stop, log)
+    if args.workers < 1 or args.cache_size < 1 or args.status_period <= 0:
+        print(
+            "heform edge: error: --workers, --cache-size and --status-period must be positive",
+            file=sys.stderr,
+        )
+        return 2
+    config = EdgeConfig(
+        fleet=args.fleet,
+        edge_id=args.edge_id,
+        workers=args.workers,
+        cache_size=args.cache_size,
+        pool=args.pool,
+        status_period_s=args.status_period,
+        metrics_out=args.metrics_out,
+    )
+    try:
+        session = open_session(ZenohOptions.from_args(args), "client", stop=stop)
+    except ZenohConfigError as exc:
+        print(f"heform edge: error: {exc}", file=sys.stderr)
+        return 1
+    with session:
+        try:
+            run_edge(session, config, stop)
+        except (ProtocolError, ValueError) as exc:
+            print(f"heform edge: error: {exc}", file=sys.stderr)
+            return 2
+    return 0
