@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Final
+
 import numpy as np
 import pytest
 
@@ -9,7 +11,7 @@ from protocol.crypto.lwe import Context
 from protocol.crypto.pool import ZeroPool
 from protocol.crypto.rng import CryptoRng
 
-TIMEOUT = 30.0  # generous: the machine may be busy; nothing here sleeps
+TIMEOUT: Final = 30.0  # generous: the machine may be busy; nothing here sleeps
 
 
 @pytest.mark.parametrize(

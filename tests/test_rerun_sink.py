@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import socket
+import subprocess
 import threading
 from pathlib import Path
 
@@ -23,6 +24,7 @@ from heform.rerun_sink import (
     mode_from_args,
     open_recording,
     parse_rerun_mode,
+    rerun_binary,
     resolve_recording_id,
     save_path_for,
     start_web_viewer,
@@ -161,6 +163,16 @@ def test_saved_recording_has_expected_entities(tmp_path: Path) -> None:
     for path in (target, agent.save_path):
         (store,) = RrdReader(path).recordings()
         assert store.recording_id == "shared-id" and store.application_id == APP_ID
+    merged = tmp_path / "all.rrd"
+    subprocess.run(
+        [rerun_binary(), "rrd", "merge", str(target), str(agent.save_path), "-o", str(merged)],
+        check=True,
+        capture_output=True,
+        timeout=60,
+    )
+    (store,) = RrdReader(merged).recordings()
+    assert store.recording_id == "shared-id"
+    assert world | agents <= entity_paths(merged)
     chunk = next(
         c for c in RrdReader(agent.save_path).stream() if c.entity_path.endswith("latency_ms")
     )

@@ -1,0 +1,471 @@
+"""``heform bench scale``: step round-trip latency over Zenoh against one edge daemon.
+
+Setup: a real ``heform router`` and ``heform edge`` (subprocesses, loopback, a free port), and
+a load generator in THIS process: K simulated agents, each with its own zenoh client session,
+its own LWE key and registration. The fleet is K/3 copies of the paper's triangle, so every
+agent has exactly the paper's per-agent load (2 edges, 1 estimating). Each agent encrypts one
+step once (from the paper's initial measurement) and then re-sends those ciphertexts with a
+fresh seq every Ts (10 Hz, random phase per agent, as independent robots would); the edge
+cannot tell (it is stateless) and does the full evaluation every time. The round trip is timed
+from just before the put to the result's arrival in the agent's subscriber callback. A result
+later than Ts, or a tick at which the previous request is still unanswered (the agent would
+have to hold its command), is a missed deadline. The first result of each agent is decrypted
+and checked against the exact integers (decrypt_errors).
+
+Cases: 3, 10 and 30 agents at N = 10 (preset ``paper``) and 3 agents at N = 120
+(``paper-N120``). Targets: p99 <= 10 ms (3 agents, N = 10), p99 <= 50 ms (3 agents, N = 120),
+no missed deadline for 30 agents at 10 Hz.
+"""
+
+from __future__ import annotations
+
+import argparse
+import heapq
+import json
+import os
+import platform
+import random
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Final
+
+NAME: Final[str] = "scale"
+HELP: Final[str] = "Step round-trip latency over Zenoh for 3/10/30 agents (N=10) and 3 (N=120)."
+
+# (agents, preset, target kind, target value)
+DEFAULT_CASES: Final[tuple[tuple[int, str], ...]] = (
+    (3, "paper"),
+    (10, "paper"),
+    (30, "paper"),
+    (3, "paper-N120"),
+)
+TARGET_P99_MS: Final[dict[tuple[int, str], float]] = {(3, "paper"): 10.0, (3, "paper-N120"): 50.0}
+TARGET_NO_MISS: Final[frozenset[tuple[int, str]]] = frozenset({(30, "paper")})
+DEFAULT_DURATION_S: Final[float] = 10.0
+DEFAULT_RATE_HZ: Final[float] = 10.0
+# Requests before this are not timed (zenoh routes, caches and allocators warm up).
+WARMUP_S: Final[float] = 1.0
+# After the last tick, results still in flight get this long to arrive.
+TAIL_S: Final[float] = 2.0
+READY_S: Final[float] = 60.0
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Register the scale bench flags."""
+    parser.add_argument(
+        "--case", action="append", default=None, metavar="AGENTSxPRESET",
+        help="a case such as 3xpaper or 3xpaper-N120 (repeatable; default: the four targets)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--duration", type=float, default=DEFAULT_DURATION_S, metavar="S",
+        help=f"timed seconds per case (default {DEFAULT_DURATION_S:g})",
+    )  # fmt: skip
+    parser.add_argument(
+        "--rate", type=float, default=DEFAULT_RATE_HZ, metavar="HZ",
+        help=f"steps per second per agent (default {DEFAULT_RATE_HZ:g}, i.e. Ts = 0.1 s)",
+    )  # fmt: skip
+    parser.add_argument("--workers", type=int, default=2, metavar="W", help="edge workers")
+    parser.add_argument("--pool", choices=("thread", "process"), default="thread")
+    parser.add_argument("--seed", type=int, default=0, metavar="S", help="phase/key seed")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def parse_case(text: str) -> tuple[int, str]:
+    """``3xpaper`` → (3, "paper")."""
+    count, sep, preset = text.partition("x")
+    if not sep or not count.isdigit() or int(count) < 1 or not preset:
+        raise ValueError(f"case {text!r} must look like 3xpaper or 3xpaper-N120")
+    return int(count), preset
+
+
+# -- simulated agents ----------------------------------------------------------------------------
+
+
+def triangle_law(agent_id: int) -> Any:
+    """Agent ``agent_id``'s law in copy ``agent_id // 3`` of the paper's triangle."""
+    from protocol.control.law import AgentEdge, AgentLaw
+    from protocol.control.scenario import paper_scenario
+
+    base = paper_scenario().agent_law(agent_id % 3)
+    off = 3 * (agent_id // 3)
+    edges = tuple(
+        AgentEdge(e.edge, e.tail + off, e.head + off, agent_id, e.desired_distance)
+        for e in base.edges
+    )
+    return AgentLaw(agent_id, edges, base.gains)
+
+
+def triangle_measurement(agent_id: int) -> Any:
+    """The paper's initial measurement of agent ``agent_id % 3``, neighbour ids shifted."""
+    from protocol.control.law import AgentMeasurement
+    from protocol.control.scenario import paper_scenario
+    from sim.runner import make_world
+
+    m = make_world(paper_scenario()).measure()[agent_id % 3]
+    off = 3 * (agent_id // 3)
+    return AgentMeasurement.from_mapping(agent_id, {j + off: r for j, r in m.relative.items()})
+
+
+@dataclass
+class SimAgent:
+    """One simulated agent: session, key, one prepared step, send/receive bookkeeping."""
+
+    agent_id: int
+    session: Any
+    fleet: str
+    preset: str
+    agent: Any = None
+    wire_inputs: Any = None
+    private: Any = None
+    key_set_id: str = ""
+    seq: int = 0
+    sent: dict[int, float] = field(default_factory=dict)
+    outstanding: int | None = None
+    latencies_ms: list[float] = field(default_factory=list)
+    eval_ms: list[float] = field(default_factory=list)
+    missed: int = 0
+    requests: int = 0
+    results: int = 0
+    errors: int = 0
+    decrypt_checked: bool = False
+    decrypt_errors: int = 0
+    timing: bool = False
+    deadline_s: float = 0.1
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def setup(self, seed: int) -> None:
+        """Key, evaluation keys, one encrypted step, registration with the edge."""
+        import zenoh
+
+        from agent_client.daemon import eval_keys_to_wire, inputs_to_wire
+        from agent_client.encrypted import EncryptedAgent
+        from protocol import keys as K
+        from protocol.codec import encode
+        from protocol.crypto.params import get_preset
+        from protocol.crypto.rng import CryptoRng
+        from protocol.messages import EdgeSpec, Register, key_set_id
+
+        law = triangle_law(self.agent_id)
+        params = get_preset(self.preset)
+        self.agent = EncryptedAgent(
+            law, params, rng=CryptoRng.from_seed(f"bench/{seed}/{self.agent_id}")
+        )
+        inputs, self.private = self.agent.prepare(triangle_measurement(self.agent_id))
+        self.wire_inputs = inputs_to_wire(inputs)
+        keys = eval_keys_to_wire(self.agent.eval_keys)
+        self.key_set_id = key_set_id(keys)
+        reg = encode(
+            Register(
+                agent_id=self.agent_id,
+                param_set=params.name,
+                key_set_id=self.key_set_id,
+                eval_keys=keys,
+                edges=tuple(EdgeSpec(edge=e.label, estimating=e.estimating) for e in law.edges),
+            )
+        )
+        from agent_client.daemon import EdgeClient
+
+        client = EdgeClient(self.session, self.fleet, self.agent_id)
+        try:
+            client.register(reg, self.key_set_id, timeout_s=READY_S)
+        finally:
+            client.close()
+        # The timed path has its own non-blocking subscribers (EdgeClient waits per request).
+        self._subs = [
+            self.session.declare_subscriber(
+                K.result_key(self.fleet, self.agent_id), self._on_result
+            ),
+            self.session.declare_subscriber(K.error_key(self.fleet, self.agent_id), self._on_error),
+        ]
+        self._pub = self.session.declare_publisher(
+            K.step_key(self.fleet, self.agent_id),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
+        self.seq = time.time_ns() // 1000
+
+    def payload(self) -> tuple[int, bytes]:
+        """The prepared step with the next seq, encoded."""
+        from protocol.codec import encode
+        from protocol.messages import StepRequest
+
+        self.seq += 1
+        req = StepRequest(
+            agent_id=self.agent_id, key_set_id=self.key_set_id, seq=self.seq,
+            edges=self.wire_inputs,
+        )  # fmt: skip
+        return self.seq, encode(req)
+
+    def tick(self) -> None:
+        """One period: send the next request unless the previous is still unanswered."""
+        with self.lock:
+            busy = self.outstanding is not None
+            if busy and self.timing:
+                self.missed += 1
+        if busy:
+            return
+        seq, data = self.payload()
+        with self.lock:
+            self.outstanding = seq
+            self.sent[seq] = time.perf_counter()
+            if self.timing:
+                self.requests += 1
+        self._pub.put(data)
+
+    def _on_result(self, sample: Any) -> None:
+        now = time.perf_counter()
+        from protocol.codec import decode
+        from protocol.messages import StepResult
+
+        try:
+            res = decode(sample.payload.to_bytes(), StepResult)
+        except Exception:
+            with self.lock:
+                self.errors += 1
+            return
+        with self.lock:
+            sent = self.sent.pop(res.seq, None)
+            if sent is None:
+                return
+            if self.outstanding == res.seq:
+                self.outstanding = None
+            rtt_ms = 1000.0 * (now - sent)
+            if self.timing:
+                self.results += 1
+                self.latencies_ms.append(rtt_ms)
+                self.eval_ms.append(res.eval_ms)
+                if rtt_ms > 1000.0 * self.deadline_s:
+                    self.missed += 1
+            check = not self.decrypt_checked
+            self.decrypt_checked = True
+        if check:
+            from agent_client.daemon import outputs_from_wire
+
+            before = self.agent.decrypt_errors
+            self.agent.finish(outputs_from_wire(res, self.agent.params.name), self.private)
+            self.decrypt_errors = self.agent.decrypt_errors - before
+
+    def _on_error(self, _sample: Any) -> None:
+        with self.lock:
+            self.errors += 1
+
+    def close(self) -> None:
+        """Undeclare the entities (the session is closed by the caller)."""
+        import contextlib
+
+        for entity in (getattr(self, "_pub", None), *getattr(self, "_subs", ())):
+            if entity is not None:
+                with contextlib.suppress(Exception):
+                    entity.undeclare()
+        if self.agent is not None:
+            self.agent.close()
+
+
+def _percentile(values: list[float], q: float) -> float | None:
+    from agent_client.daemon import percentile
+
+    return percentile(values, q)
+
+
+def run_case(
+    endpoint: str, fleet: str, n_agents: int, preset: str, args: argparse.Namespace
+) -> dict[str, Any]:
+    """Open K sessions, register K agents, drive them at the rate, collect the figures."""
+    from heform.zenoh_config import ZenohOptions, open_session
+
+    period = 1.0 / args.rate
+    agents: list[SimAgent] = []
+    sessions = []
+    t_setup = time.perf_counter()
+    try:
+        for i in range(n_agents):
+            s = open_session(ZenohOptions(connect=(endpoint,)), "client")
+            sessions.append(s)
+            a = SimAgent(i, s, fleet, preset, deadline_s=period)
+            a.setup(args.seed)
+            agents.append(a)
+        setup_s = time.perf_counter() - t_setup
+        rnd = random.Random(args.seed)
+        start = time.perf_counter() + 0.2
+        heap = [(start + rnd.uniform(0, period), i) for i in range(n_agents)]
+        heapq.heapify(heap)
+        timed_from = start + WARMUP_S
+        end = timed_from + args.duration
+        timing = False
+        while heap:
+            when, i = heapq.heappop(heap)
+            if when >= end:
+                continue
+            delay = when - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)  # the load generator's clock: a tick is due at ``when``
+            if not timing and when >= timed_from:
+                timing = True
+                for a in agents:
+                    with a.lock:
+                        a.timing = True
+            agents[i].tick()
+            heapq.heappush(heap, (when + period, i))
+        # Let in-flight results arrive (bounded): each agent's last request.
+        tail_end = time.perf_counter() + TAIL_S
+        while time.perf_counter() < tail_end and any(a.outstanding is not None for a in agents):
+            time.sleep(0.01)
+        for a in agents:
+            with a.lock:
+                a.timing = False
+                if a.outstanding is not None:
+                    a.missed += 1  # never answered
+    finally:
+        for a in agents:
+            a.close()
+        for s in sessions:
+            s.close()
+    lat = [x for a in agents for x in a.latencies_ms]
+    ev = [x for a in agents for x in a.eval_ms]
+    from protocol.crypto.params import get_preset
+
+    out: dict[str, Any] = {
+        "agents": n_agents,
+        "preset": preset,
+        "N": get_preset(preset).n,
+        "rate_hz": args.rate,
+        "duration_s": args.duration,
+        "setup_s": round(setup_s, 2),
+        "requests": sum(a.requests for a in agents),
+        "results": sum(a.results for a in agents),
+        "missed_deadlines": sum(a.missed for a in agents),
+        "latency_ms_p50": _percentile(lat, 50),
+        "latency_ms_p99": _percentile(lat, 99),
+        "latency_ms_max": max(lat) if lat else None,
+        "edge_eval_ms_p50": _percentile(ev, 50),
+        "edge_eval_ms_p99": _percentile(ev, 99),
+        "decrypt_errors": sum(a.decrypt_errors for a in agents),
+        "errors": sum(a.errors for a in agents),
+    }
+    key = (n_agents, preset)
+    if key in TARGET_P99_MS:
+        target = TARGET_P99_MS[key]
+        p99 = out["latency_ms_p99"]
+        out["target"] = f"p99 <= {target:g} ms"
+        out["met"] = p99 is not None and p99 <= target
+    elif key in TARGET_NO_MISS:
+        out["target"] = "no missed deadline"
+        out["met"] = out["missed_deadlines"] == 0 and out["results"] > 0
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    """Start router and edge, run every case, print the figures."""
+    from heform.supervisor import ChildSpec, Supervisor, SupervisorError, free_port, port_accepting
+
+    try:
+        cases = [parse_case(c) for c in args.case] if args.case else list(DEFAULT_CASES)
+    except ValueError as exc:
+        print(f"heform bench scale: error: {exc}", file=sys.stderr)
+        return 2
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    fleet = "bench"
+    py = [sys.executable, "-m", "heform"]
+    results: list[dict[str, Any]] = []
+    sup = Supervisor(progress=sys.stderr)
+    try:
+        sup.start(
+            ChildSpec(
+                "router",
+                [*py, "router", "--listen", endpoint, "--log-level", "WARNING"],
+                ready=lambda: port_accepting("127.0.0.1", port),
+            )
+        )
+        for n_agents, preset in cases:
+            # A fresh edge per case: its metrics and caches start empty.
+            edge_argv = [
+                *py, "edge", "--connect", endpoint, "--fleet", fleet,
+                "--workers", str(args.workers), "--pool", args.pool,
+                "--cache-size", str(max(64, 2 * n_agents)), "--log-level", "WARNING",
+            ]  # fmt: skip
+            edge = sup.start(
+                ChildSpec(
+                    f"edge-{n_agents}x{preset}",
+                    edge_argv,
+                    ready=_edge_alive_probe(endpoint, fleet),
+                )
+            )
+            sup.say(f"case {n_agents} agents x {preset}: setting up")
+            res = run_case(endpoint, fleet, n_agents, preset, args)
+            sup.say(
+                f"case {n_agents} x {preset}: p50 {_fmt(res['latency_ms_p50'])} ms,"
+                f" p99 {_fmt(res['latency_ms_p99'])} ms, missed {res['missed_deadlines']}"
+                f" of {res['requests']}"
+            )
+            results.append(res)
+            sup.stop_child(edge)
+            sup.children.remove(edge)
+    except SupervisorError as exc:
+        print(f"heform bench scale: error: {exc}", file=sys.stderr)
+        sup.stop_all()
+        return 1
+    finally:
+        sup.stop_all()
+    report = {
+        "kind": "scale",
+        "host": {
+            "cpus": os.cpu_count(),
+            "python": platform.python_version(),
+            "machine": platform.machine(),
+        },
+        "edge": {"workers": args.workers, "pool": args.pool},
+        "load": "one process, one zenoh client session per simulated agent; K/3 copies of the"
+        " paper's triangle; one encrypted step per agent re-sent with a fresh seq at the rate,"
+        " random phase; router and edge are separate processes on loopback",
+        "cases": results,
+    }
+    if args.json:
+        print(json.dumps(report, sort_keys=True))
+    else:
+        print(f"{'agents':>6} {'preset':>11} {'p50 ms':>8} {'p99 ms':>8} {'eval p50':>9}"
+              f" {'missed':>7} {'target':>22} met")
+        for r in results:
+            print(
+                f"{r['agents']:>6} {r['preset']:>11} {_fmt(r['latency_ms_p50']):>8}"
+                f" {_fmt(r['latency_ms_p99']):>8} {_fmt(r['edge_eval_ms_p50']):>9}"
+                f" {r['missed_deadlines']:>7} {r.get('target', '-'):>22}"
+                f" {r.get('met', '-')}"
+            )
+    return 0
+
+
+def _edge_alive_probe(endpoint: str, fleet: str) -> Any:
+    """A readiness condition: the edge's liveliness token is visible through the router."""
+    from heform.zenoh_config import ZenohOptions, open_session
+    from protocol import keys as K
+
+    state: dict[str, Any] = {}
+
+    def ready() -> bool:
+        if "session" not in state:
+            state["session"] = open_session(ZenohOptions(connect=(endpoint,)), "client")
+        replies = state["session"].liveliness().get(K.edge_alive_pattern(fleet), timeout=0.5)
+        found = any(getattr(r, "ok", None) is not None for r in replies)
+        if found:
+            state.pop("session").close()
+        return found
+
+    return ready
+
+
+def _fmt(x: float | None) -> str:
+    return "-" if x is None else f"{x:.2f}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m heform.bench.scale`` (until ``heform bench`` registers this kind)."""
+    parser = argparse.ArgumentParser(prog="heform bench scale", description=HELP)
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
