@@ -22,7 +22,7 @@ from protocol.control.dataflow import EdgeInput, EdgeOutput, EstimatorInput, Eva
 from protocol.control.encoding import Encoding
 from protocol.control.law import AgentLaw, AgentMeasurement
 from protocol.control.quantizers import QuantizerError, quantize_log, quantize_uniform
-from protocol.crypto.lwe import Ciphertext, Context
+from protocol.crypto.lwe import Ciphertext, Context, Enc2Ciphertext
 from protocol.crypto.params import ParamSet, get_preset
 from protocol.crypto.pool import ZeroPool
 from protocol.crypto.rng import CryptoRng
@@ -163,7 +163,7 @@ class EncryptedAgent:
         """μ̂_k = s1·s2·ξ̄̄_k from the last decryption."""
         return dict(self._mu_hat)
 
-    def _enc2(self, m: object):  # noqa: ANN202 - Enc2Ciphertext
+    def _enc2(self, m: object) -> Enc2Ciphertext:
         return self.ctx.enc2(self._sk, m, self._rng, pool=self.pool)
 
     def prepare(self, measurement: AgentMeasurement) -> tuple[list[EdgeInput], StepPrivate]:
@@ -229,7 +229,9 @@ class EncryptedAgent:
             )
         return inputs, private
 
-    def finish(self, outputs: Sequence[EdgeOutput], private: StepPrivate) -> npt.NDArray[np.float64]:
+    def finish(
+        self, outputs: Sequence[EdgeOutput], private: StepPrivate
+    ) -> npt.NDArray[np.float64]:
         """Decrypt, rescale and sum: u_i = −Σ b_ik g_k + Σ_tail h_k; advance μ̂."""
         by_label: Mapping[str, EdgeOutput] = {o.edge: o for o in outputs}
         u = np.zeros(2)

@@ -614,6 +614,7 @@ class EdgeDaemon:
                     key,
                     congestion_control=zenoh.CongestionControl.BLOCK,
                     reliability=zenoh.Reliability.RELIABLE,
+                    express=True,
                 )
                 self._publishers[key] = pub
             return pub

@@ -5,7 +5,8 @@ Modes (``parse_rerun_mode``):
 * ``auto`` (default; ``$HEFORM_RERUN`` overrides the default): ``spawn`` where there is a display
   ($DISPLAY or $WAYLAND_DISPLAY), otherwise ``web`` — ``rr.spawn`` without a display blocks and
   drops data;
-* ``spawn``: start (or reuse, on port 9876) a native viewer and stream to it;
+* ``spawn``: start (or reuse, on port 9876) a native viewer and stream to it (without a display:
+  a warning, then ``web``);
 * ``web`` / ``web:PORT``: start ``rerun --serve-web --bind 127.0.0.1`` as a child process (web
   viewer on PORT, default 9090 or a free port if taken; gRPC proxy on a free port), stream to it
   and print the viewer URL; the child is stopped when the sink closes (an open browser tab keeps
@@ -32,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import logging
 import os
 import shutil
 import socket
@@ -56,10 +58,14 @@ __all__ = [
     "RerunMode",
     "RerunModeError",
     "RerunSink",
+    "RerunViewerError",
     "WebViewer",
     "add_rerun_arguments",
     "agent_path",
+    "agent_process",
+    "edge_color",
     "has_display",
+    "mode_from_args",
     "open_recording",
     "parse_rerun_mode",
     "rerun_binary",
@@ -68,6 +74,8 @@ __all__ = [
     "start_web_viewer",
     "web_viewer_url",
 ]
+
+log = logging.getLogger("heform.rerun")
 
 APP_ID: Final[str] = "heform"
 RECORDING_ID_ENV: Final[str] = "HEFORM_RERUN_RECORDING_ID"
@@ -602,6 +610,10 @@ def open_recording(
     """
     m = parse_rerun_mode(mode) if isinstance(mode, str) else mode
     m = m.resolved()
+    if m.kind == "spawn" and not has_display():
+        # A viewer spawned without a display blocks the SDK and drops the data.
+        log.warning("rerun: no $DISPLAY/$WAYLAND_DISPLAY, serving the web viewer instead of spawn")
+        m = RerunMode("web")
     rid = resolve_recording_id(recording_id)
     if m.kind == "off":
         return RerunSink(m, rid, app_id)

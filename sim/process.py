@@ -451,6 +451,10 @@ class SimProcess:
                 )
                 for i in range(self.n)
             ]
+            # Heartbeats follow the clock's congestion policy; the final "done" always blocks.
+            heartbeat_pub = session.declare_publisher(
+                status_key(cfg.fleet), congestion_control=cc, express=True
+            )
             status_pub = session.declare_publisher(
                 status_key(cfg.fleet), congestion_control=zenoh.CongestionControl.BLOCK
             )
@@ -469,7 +473,7 @@ class SimProcess:
                 while t < steps and not self.stop.is_set():
                     meas = self.world.measure()
                     self._publish_measurements(pubs, t, meas)
-                    status_pub.put(self._status(t, done=False))
+                    heartbeat_pub.put(self._status(t, done=False))
                     self._log_world(t, meas)
                     if cfg.lockstep:
                         if not self._wait_lockstep(pubs, t, meas):
@@ -486,9 +490,8 @@ class SimProcess:
                     t += 1
                 self._log_world(t, None)
                 acknowledged = self._announce_done(status_pub, t)
-                for p in pubs:
+                for p in (*pubs, heartbeat_pub, status_pub):
                     p.undeclare()
-                status_pub.undeclare()
         completed = t >= steps
         extra = {
             "completed": completed,

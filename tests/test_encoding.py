@@ -24,7 +24,7 @@ def test_default_magnitudes() -> None:
 @pytest.mark.parametrize("n", [10, 30, 60, 90, 120])
 def test_paper_presets_carry_the_derived_L(n: int) -> None:
     name = "paper" if n == 10 else f"paper-N{n}"
-    assert get_preset(name).L == derive_paper_L(n)
+    assert derive_paper_L(n) == get_preset(name).L
 
 
 def test_derived_L_is_the_smallest_power_of_ten() -> None:

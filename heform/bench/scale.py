@@ -183,6 +183,7 @@ class SimAgent:
             K.step_key(self.fleet, self.agent_id),
             congestion_control=zenoh.CongestionControl.BLOCK,
             reliability=zenoh.Reliability.RELIABLE,
+            express=True,
         )
         self.seq = time.time_ns() // 1000
 

@@ -4,7 +4,8 @@ The world (pymunk discs with LIDAR, or kinematic single integrators) publishes e
 body-frame neighbour measurements on ``heform-sim/FLEET/robot/I/measurement`` and applies the
 velocities agents send on ``heform-sim/FLEET/robot/I/command`` (see ``protocol.sim_messages``).
 Exit codes: 0 after a complete run, 2 for a refused configuration, 128 + signal number after
-SIGINT/SIGTERM (the state file is still written, with ``completed: false``).
+SIGINT/SIGTERM (the state file is still written, with ``completed: false``), 1 if the web
+viewer cannot start.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ NAME: Final[str] = "sim"
 HELP: Final[str] = "Run the simulated robots (pymunk or kinematic world) as a zenoh process."
 
 EXIT_CONFIG: Final[int] = 2
+EXIT_FAILURE: Final[int] = 1
 STOP_SIGNALS: Final[tuple[signal.Signals, ...]] = (signal.SIGINT, signal.SIGTERM)
 
 
@@ -80,17 +82,8 @@ def _print_state(state: dict[str, Any]) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Build the world, serve it on zenoh until the run ends, write the state file."""
-    from heform.rerun_sink import (
-        APP_ID,
-        RerunModeError,
-        mode_from_args,
-        open_recording,
-    )
+    from heform.rerun_sink import APP_ID, RerunViewerError, mode_from_args, open_recording
     from heform.zenoh_config import ZenohConfigError, ZenohOptions
-    from protocol.control.graphs import GraphError
-    from protocol.control.law import GainsError
-    from protocol.control.scenario import ScenarioError
-    from protocol.sim_messages import SimMessageError
     from sim.process import SimConfig, SimProcess, write_state
 
     if not logging.getLogger().handlers:
@@ -108,10 +101,7 @@ def run(args: argparse.Namespace) -> int:
         )
         mode = mode_from_args(args)
         process = SimProcess(config, ZenohOptions.from_args(args))
-    except (GraphError, GainsError, ScenarioError, SimMessageError, RerunModeError) as exc:
-        print(f"heform sim: error: {exc}", file=sys.stderr)
-        return EXIT_CONFIG
-    except ValueError as exc:  # SimConfig's own checks
+    except ValueError as exc:  # GraphError, ScenarioError, FleetNameError, RerunModeError, ...
         print(f"heform sim: error: {exc}", file=sys.stderr)
         return EXIT_CONFIG
 
@@ -130,6 +120,9 @@ def run(args: argparse.Namespace) -> int:
     except ZenohConfigError as exc:
         print(f"heform sim: error: {exc}", file=sys.stderr)
         return EXIT_CONFIG
+    except RerunViewerError as exc:
+        print(f"heform sim: error: {exc}", file=sys.stderr)
+        return EXIT_FAILURE
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)

@@ -34,6 +34,8 @@ SP_GAIN: Final = 1
 SP_Z: Final = 4
 SP_ZINV: Final = 3
 SP_E: Final = 3
+#: plaintext bounds of the deepest chain's Enc2 multipliers, innermost first: z̃̄, z̄, c̄
+DEFAULT_MULTIPLIERS: Final = (10**SP_ZINV, 10**SP_Z, 10**SP_GAIN)
 
 
 @dataclass(frozen=True)
@@ -156,15 +158,14 @@ def chain_noise_worst(params: ParamSet, multiplier_bounds: tuple[int, ...]) -> i
     return e
 
 
-def derive_paper_L(n: int, multiplier_bounds: tuple[int, ...] = (10**SP_ZINV, 10**SP_Z, 10**SP_GAIN)) -> int:
-    """Smallest power of ten L with the deepest chain's worst-case noise < L/2 (paper scheme)."""
-    from protocol.crypto.params import ParamSet as _PS
+def derive_paper_L(n: int, multiplier_bounds: tuple[int, ...] = DEFAULT_MULTIPLIERS) -> int:
+    """Smallest power of ten L with the deepest chain's worst-case noise < L/2 (paper scheme).
 
-    lscale = 10
+    The gadget length l = ⌈log_10(L·p)⌉ grows with L, so the noise bound is recomputed per L.
+    """
+    lscale = 1000  # L must exceed twice the fresh noise bound 100 to be a valid set at all
     while True:
-        ps = _PS(
-            name="derive", n=n, p=10**13, L=lscale, base=10, error="uniform", error_bound=100
-        ) if lscale > 200 else None
-        if ps is not None and 2 * chain_noise_worst(ps, multiplier_bounds) < lscale:
+        ps = ParamSet(name="derive", n=n, p=10**13, L=lscale, base=10, error_bound=100)
+        if 2 * chain_noise_worst(ps, multiplier_bounds) < lscale:
             return lscale
         lscale *= 10

@@ -58,6 +58,11 @@ class SecretKey:
             return [int(v) % self.params.q for v in np.asarray(self.data)]
         return [int(v) for v in ring.to_ints(self.data)]
 
+    @cached_property
+    def _plans(self) -> dict[tuple[str, int], object]:
+        """Per-ring product plans of this key (Ring.prepare_key), built on first use."""
+        return {}
+
 
 @dataclass(frozen=True, eq=False)
 class Ciphertext:
@@ -93,6 +98,11 @@ class Enc2Ciphertext:
     def float_view(self) -> npt.NDArray[np.float64]:
         """Limbs as float64, cached: ×_C runs through BLAS on it."""
         return self.data.astype(np.float64)
+
+    @cached_property
+    def _forms(self) -> dict[tuple[str, int], object]:
+        """Per-ring ×_C forms of the matrix (Ring.pack_matrix), built on first use."""
+        return {}
 
 
 class Context:
@@ -185,6 +195,15 @@ class Context:
             self.params, rng.discrete_gaussian(float(self.params.secret_sigma or 1), n), small=True
         )
 
+    def _plan(self, sk: SecretKey) -> object:
+        """The ring's product plan for sk, cached on the key."""
+        tag = (type(self.ring).__name__, self.ring.q)
+        plans = sk._plans
+        plan = plans.get(tag)
+        if plan is None:
+            plan = plans[tag] = self.ring.prepare_key(sk.data, sk.small)
+        return plan
+
     def secret_vector_ints(self, sk: SecretKey) -> list[int]:
         """s = [1, skᵀ]ᵀ as Python ints in [0, q)."""
         return [1, *sk.ints(self.ring)]
@@ -196,15 +215,16 @@ class Context:
         return rng.discrete_gaussian(float(self.params.sigma or 1), count)
 
     def _enc_raw(self, sk: SecretKey, m: I64, rng: CryptoRng) -> Elems:
-        shape = m.shape
-        count = int(np.prod(shape, dtype=np.int64))
-        a = self.ring.uniform((*shape, self.params.n), rng)
-        e = self._errors(count, rng).reshape(shape)
-        ask = self.ring.dot(a, sk.data, sk.small)
-        lm = self.ring.mul_small(self.ring.from_signed(m), self.params.L)
-        b = self.ring.sub(self.ring.add(lm, self.ring.from_signed(e)), ask)
-        axis = -2 if self.ring.extra_dims else -1
-        return np.concatenate([np.expand_dims(b, axis), a], axis=axis)
+        # The ring draws A first, then asks for the errors: the keystream order of Enc.
+        return self.ring.enc_rows(
+            m.shape,
+            self.params.n,
+            self._plan(sk),
+            m,
+            self.params.L,
+            lambda count: self._errors(count, rng),
+            rng,
+        )
 
     def enc(self, sk: SecretKey, m: object, rng: CryptoRng | None = None) -> Ciphertext:
         """Enc(m) = [(−A·sk + L·m + e) mod q, A] for every entry of m."""
@@ -219,25 +239,22 @@ class Context:
     def phase(self, sk: SecretKey, c: Ciphertext) -> Elems:
         """(c·s) mod q = b + A·sk."""
         self._check_ct(c)
-        if self.ring.extra_dims:
-            b, a = c.data[..., 0, :], c.data[..., 1:, :]
-        else:
-            b, a = c.data[..., 0], c.data[..., 1:]
-        return self.ring.add(b, self.ring.dot(a, sk.data, sk.small))
+        return self.ring.phase(c.data, self._plan(sk))
 
     def dec(self, sk: SecretKey, c: Ciphertext) -> I64:
         """Dec(c) = ⌈((c·s) mod q)/L⌋, in Z_p."""
-        m, _ = self.ring.round_div(self.phase(sk, c), self.params.L, self.params.p)
+        m, _ = self.dec_with_noise(sk, c)
         return m
 
     def noise(self, sk: SecretKey, c: Ciphertext) -> I64:
         """Exact noise e = ((c·s) mod q) − L·Dec(c): the agent-side diagnostic."""
-        _, e = self.ring.round_div(self.phase(sk, c), self.params.L, self.params.p)
+        _, e = self.dec_with_noise(sk, c)
         return e
 
     def dec_with_noise(self, sk: SecretKey, c: Ciphertext) -> tuple[I64, I64]:
         """(Dec(c), noise) in one pass."""
-        return self.ring.round_div(self.phase(sk, c), self.params.L, self.params.p)
+        self._check_ct(c)
+        return self.ring.phase_round(c.data, self._plan(sk), self.params.L, self.params.p)
 
     # -- homomorphic operations -------------------------------------------------------------
     def add(self, c1: Ciphertext, c2: Ciphertext) -> Ciphertext:
@@ -306,8 +323,19 @@ class Context:
                 f"×_C needs matching message shapes, got Enc2 {m1.shape} and Enc {c2.shape}"
             )
         d = self.digits(c2)
+        packed = self._packed(m1)
+        if packed is not None:
+            return Ciphertext(self.params, self.ring.combine_packed(d, packed))
         mat = m1.float_view if isinstance(self.ring, LimbRing) else m1.data
         return Ciphertext(self.params, self.ring.combine(d, mat))
+
+    def _packed(self, m1: Enc2Ciphertext) -> object | None:
+        """The ring's ×_C form of an Enc2 matrix (None: use the plain one), cached on it."""
+        tag = (type(self.ring).__name__, self.ring.q)
+        forms = m1._forms
+        if tag not in forms:
+            forms[tag] = self.ring.pack_matrix(m1.data, self.params.digit_max)
+        return forms[tag]
 
     # -- serialisation helpers -----------------------------------------------------------
     def ciphertext_from_ints(self, values: object) -> Ciphertext:

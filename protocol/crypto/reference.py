@@ -58,7 +58,8 @@ class Reference:
         """Enc(m) = [(−A·sk + L·m + e) mod q, A] for one integer m."""
         q = self.q
         a = [cmod(self._below(q), q) for _ in range(self.params.n)]
-        b = cmod(-sum(x * s for x, s in zip(a, sk, strict=True)) + self.params.L * m + self._error(), q)
+        a_sk = sum(x * s for x, s in zip(a, sk, strict=True))
+        b = cmod(-a_sk + self.params.L * m + self._error(), q)
         return [b, *a]
 
     def dec(self, sk: Vec, c: Sequence[int]) -> int:

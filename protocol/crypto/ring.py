@@ -3,17 +3,25 @@
 * :class:`U64Ring` — q = 2^k with k <= 64: one ``uint64`` per entry, native wraparound.
 * :class:`LimbRing` — any q (powers of ten, 2^96, 2^128, ...): 16-bit limbs held in ``int64``
   (shape ``(..., K)``, little-endian), products through float64 BLAS where they stay below 2^53,
-  exact reduction by folding high limbs with a table of 2^(16t) mod q and a final
-  float-estimated quotient corrected by exact comparison.
+  exact reduction by folding limbs with a table of 2^(16t) mod q (one matrix product) and a
+  float-estimated quotient whose rare off-by-one is corrected by exact comparison.
 
 Elements are canonical representatives in [0, q). Python-object arrays appear only in
 ``from_ints``/``to_ints``, which exist for tests, vectors and diagnostics, never for hot paths.
+
+Besides the element-wise API, each ring offers fused forms of the scheme's hot paths (used by
+:mod:`protocol.crypto.lwe`): a per-key plan (:meth:`Ring.prepare_key`), whole-row encryption
+(:meth:`Ring.enc_rows`), phase and rounding in one pass (:meth:`Ring.phase_round`) and a packed
+Enc2 matrix for ×_C (:meth:`Ring.pack_matrix`, :meth:`Ring.combine_packed`). They return
+exactly what the element-wise composition returns and draw the same keystream bytes.
 """
 
 from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Final
 
 import numpy as np
@@ -23,16 +31,73 @@ from protocol.crypto.errors import ModulusRangeError, ParameterError
 from protocol.crypto.rng import CryptoRng
 
 I64 = npt.NDArray[np.int64]
+F64 = npt.NDArray[np.float64]
+U16 = npt.NDArray[np.uint16]
 Elems = npt.NDArray  # uint64 (U64Ring) or int64 limbs (LimbRing)
 
 LIMB_BITS: Final = 16
 LIMB_MASK: Final = (1 << LIMB_BITS) - 1
-_PAD: Final = 3  # spare limbs so that carries of values < 2^62 never overflow
+_WORD_MASK: Final = (1 << 32) - 1
+#: float64 holds every integer of magnitude below 2^53 exactly
+_EXACT: Final = 1 << 53
+#: keystream bytes per CryptoRng call: small reads reuse malloc's arena instead of fresh pages,
+#: which reads the same stream about twice as fast as one large call
+_RNG_CHUNK: Final = 1 << 16
+#: candidates per block of the rejection sampler (a few hundred kB: stays in cache)
+_SAMPLE_BLOCK: Final = 1 << 15
+#: float64 elements per block when converting operands of a matrix product (512 kB)
+_MATMUL_BLOCK: Final = 1 << 16
+#: an ErrorSampler draws ``count`` noise values from the stream (after the mask, as Enc does)
+ErrorSampler = Callable[[int], I64]
 
 
 def _int_limbs(value: int, count: int) -> list[int]:
     """Little-endian 16-bit limbs of a non-negative Python int."""
     return [(value >> (LIMB_BITS * t)) & LIMB_MASK for t in range(count)]
+
+
+def _n_limbs(value: int) -> int:
+    """Number of 16-bit limbs of a non-negative Python int (at least 1)."""
+    return max(1, -(-value.bit_length() // LIMB_BITS))
+
+
+def _keystream(rng: CryptoRng, count: int, itemsize: int) -> npt.NDArray:
+    """``count`` little-endian words of ``itemsize`` bytes: the bytes of one ``rng.bytes`` call."""
+    dtype = np.dtype(f"<u{itemsize}")
+    if count * itemsize <= _RNG_CHUNK:
+        return np.frombuffer(rng.bytes(count * itemsize), dtype=dtype).copy()
+    out = np.empty(count, dtype=dtype)
+    step = _RNG_CHUNK // itemsize
+    # CTR mode is a stream: consecutive reads are the same bytes as one read of their sum.
+    for s in range(0, count, step):
+        e = min(count, s + step)
+        out[s:e] = np.frombuffer(rng.bytes(itemsize * (e - s)), dtype=dtype)
+    return out
+
+
+def _rows_matmul(src: npt.NDArray, mat: F64) -> F64:
+    """``src.astype(float64) @ mat`` for a 2-D ``src``, converting in cache-sized row blocks."""
+    rows, width = src.shape
+    block = max(1, _MATMUL_BLOCK // max(1, width))
+    if rows <= block:
+        return np.asarray(src, dtype=np.float64) @ mat
+    out = np.empty((rows, mat.shape[1]), dtype=np.float64)
+    buf = np.empty((block, width), dtype=np.float64)
+    for s in range(0, rows, block):
+        e = min(rows, s + block)
+        b = buf[: e - s]
+        np.copyto(b, src[s:e], casting="unsafe")
+        np.matmul(b, mat, out=out[s:e])
+    return out
+
+
+def _carry(x: I64) -> I64:
+    """Carry-propagate in place: every limb but the last into [0, 2^16), the last keeps sign."""
+    for t in range(x.shape[-1] - 1):
+        c = x[..., t] >> LIMB_BITS
+        x[..., t] &= LIMB_MASK
+        x[..., t + 1] += c
+    return x
 
 
 class Ring(ABC):
@@ -102,6 +167,58 @@ class Ring(ABC):
     def check(self, x: Elems) -> None:
         """Raise if ``x`` is not an element array of this ring (dtype, trailing axis)."""
 
+    # -- fused hot paths (defaults compose the element-wise API) ---------------------------
+    def prepare_key(self, key: Elems | I64, small: bool) -> object:
+        """A reusable plan for products with one secret key (cache it per key)."""
+        return (key, small)
+
+    def dot_prepared(self, a: Elems, plan: object) -> Elems:
+        """``dot`` with a key plan from :meth:`prepare_key`."""
+        key, small = plan  # type: ignore[misc]
+        return self.dot(a, key, small)
+
+    def enc_rows(
+        self,
+        shape: tuple[int, ...],
+        n: int,
+        plan: object,
+        m: I64,
+        lscale: int,
+        errors: ErrorSampler,
+        rng: CryptoRng,
+    ) -> Elems:
+        """Rows [b, A] with b = (−A·sk + L·m + e) mod q for each entry of ``m`` (shape)."""
+        count = math.prod(shape)
+        a = self.uniform((*shape, n), rng)
+        e = np.asarray(errors(count), dtype=np.int64).reshape(shape)
+        ask = self.dot_prepared(a, plan)
+        lm = self.mul_small(self.from_signed(np.asarray(m, dtype=np.int64)), lscale)
+        b = self.sub(self.add(lm, self.from_signed(e)), ask)
+        axis = -2 if self.extra_dims else -1
+        return np.concatenate([np.expand_dims(b, axis), a], axis=axis)
+
+    def phase(self, c: Elems, plan: object) -> Elems:
+        """(c·s) mod q = b + A·sk for rows c = [b, A] (logical shape (..., N+1))."""
+        if self.extra_dims:
+            b, a = c[..., 0, :], c[..., 1:, :]
+        else:
+            b, a = c[..., 0], c[..., 1:]
+        return self.add(b, self.dot_prepared(a, plan))
+
+    def phase_round(
+        self, c: Elems, plan: object, lscale: int, p: int
+    ) -> tuple[I64, I64]:
+        """``round_div(phase(c))``: Dec and the exact noise in one pass."""
+        return self.round_div(self.phase(c, plan), lscale, p)
+
+    def pack_matrix(self, m: Elems, digit_max: int) -> object | None:
+        """A ×_C-ready form of an Enc2 matrix (..., R, C) for digits |d| <= digit_max, or None."""
+        return None
+
+    def combine_packed(self, d: I64, packed: object) -> Elems:
+        """``combine`` against a matrix packed by :meth:`pack_matrix`."""
+        raise NotImplementedError
+
 
 class U64Ring(Ring):
     """Z_{2^k}, k <= 64, on native uint64 wraparound."""
@@ -132,7 +249,9 @@ class U64Ring(Ring):
         return np.vectorize(int, otypes=[object])(x) if x.size else x.astype(object)
 
     def uniform(self, shape: tuple[int, ...], rng: CryptoRng) -> Elems:
-        return rng.uint64(math.prod(shape)).reshape(shape) & self.mask
+        x = _keystream(rng, math.prod(shape), 8).astype(np.uint64, copy=False)
+        x &= self.mask
+        return x.reshape(shape)
 
     def add(self, a: Elems, b: Elems) -> Elems:
         return (a + b) & self.mask
@@ -148,14 +267,53 @@ class U64Ring(Ring):
         k = np.asarray(key).astype(np.uint64) if small_key else key
         return np.matmul(a, k) & self.mask
 
+    def prepare_key(self, key: Elems | I64, small: bool) -> object:
+        # Signed small keys wrap to their residues mod 2^64, which is all matmul needs.
+        return np.asarray(key).astype(np.uint64) if small else np.asarray(key, dtype=np.uint64)
+
+    def dot_prepared(self, a: Elems, plan: object) -> Elems:
+        return np.matmul(a, plan) & self.mask  # type: ignore[call-overload]
+
+    def enc_rows(
+        self,
+        shape: tuple[int, ...],
+        n: int,
+        plan: object,
+        m: I64,
+        lscale: int,
+        errors: ErrorSampler,
+        rng: CryptoRng,
+    ) -> Elems:
+        count = math.prod(shape)
+        a = self.uniform((count, n), rng)
+        e = np.asarray(errors(count), dtype=np.int64).reshape(count)
+        out = np.empty((count, n + 1), dtype=np.uint64)
+        out[:, 1:] = a
+        # Every step is a ring operation mod 2^64, and 2^k divides 2^64: mask once at the end.
+        b = np.asarray(m, dtype=np.int64).reshape(count).astype(np.uint64) * np.uint64(lscale)
+        b += e.astype(np.uint64)
+        b -= np.matmul(a, plan)  # type: ignore[call-overload]
+        out[:, 0] = b & self.mask
+        return out.reshape((*shape, n + 1))
+
     def digits(self, x: Elems, base: int, count: int, balanced: bool) -> I64:
         shape = x.shape
         out = np.empty((*shape, count), dtype=np.int64)
-        rem = x.copy()
         b = np.uint64(base)
-        for i in range(count):
-            out[..., i] = (rem % b).astype(np.int64)
-            rem = rem // b
+        if base & (base - 1) == 0:
+            # Power-of-two base: digits are bit fields.
+            bits = base.bit_length() - 1
+            for i in range(count):
+                sh = bits * i
+                if sh >= 64:
+                    out[..., i] = 0
+                else:
+                    out[..., i] = ((x >> np.uint64(sh)) & (b - np.uint64(1))).astype(np.int64)
+        else:
+            rem = x.copy()
+            for i in range(count):
+                out[..., i] = (rem % b).astype(np.int64)
+                rem = rem // b
         if balanced:
             _balance(out, base, exact_wrap=base**count == self.q)
         return out
@@ -219,6 +377,31 @@ def _balance(d: I64, base: int, exact_wrap: bool) -> None:
         d[..., i] = v
 
 
+@dataclass(frozen=True, eq=False)
+class _LimbKey:
+    """Toeplitz (limb-shift) matrices of one key: a row of limbs times it is A·sk, unreduced."""
+
+    #: (N·K, T16) for rows of 16-bit limbs; output column t has weight 2^(16t)
+    s16: F64
+    #: |output| < 2^bits16
+    bits16: int
+    #: (N·K/2, K/2) for rows of 32-bit words (small keys, even K), output column w at 2^(32w)
+    s32: F64 | None
+    bits32: int
+
+
+@dataclass(frozen=True, eq=False)
+class _Packed:
+    """An Enc2 matrix (..., R, C, K) as 32-bit words in float64, shape (..., R, C·K32)."""
+
+    words: F64
+    data: I64
+    rows: int
+    cols: int
+    #: digits pieces of ``piece_bits`` keep every partial sum of d·M below 2^53
+    piece_bits: int
+
+
 class LimbRing(Ring):
     """Z_q for arbitrary q on 16-bit limbs (power-of-two q takes a masking fast path)."""
 
@@ -228,92 +411,165 @@ class LimbRing(Ring):
         if q < 2:
             raise ParameterError(f"q must be >= 2, got {q}")
         self.q = q
-        self.K = max(1, ((q - 1).bit_length() + LIMB_BITS - 1) // LIMB_BITS)
-        self.width = 2 * self.K
+        self.K = _n_limbs(q - 1)
+        K = self.K
+        self.width = 2 * K
         self.pow2 = q & (q - 1) == 0
-        self.q_limbs = np.array(_int_limbs(q, self.K + 1), dtype=np.int64)  # q may be 2^(16K)
+        self.q_limbs = np.array(_int_limbs(q, K + 1), dtype=np.int64)  # q may be 2^(16K)
+        self._qk = np.ascontiguousarray(self.q_limbs[:K])
+        self._qk_list = [int(v) for v in self._qk]
+        self._full = q == 1 << (LIMB_BITS * K)  # every K-limb vector lies below q
         self.top_mask = np.int64(LIMB_MASK)
         if self.pow2:
             k = q.bit_length() - 1
-            rem_bits = k - LIMB_BITS * (self.K - 1)
+            rem_bits = k - LIMB_BITS * (K - 1)
             self.top_mask = np.int64((1 << rem_bits) - 1)
-        # 2^(16t) mod q for every limb position a reduction may meet.
-        self._tmax = 2 * self.K + 2 * _PAD + 8
+            self.K32 = -(-K // 2)
+            self._top32 = np.int64((1 << (k - 32 * (self.K32 - 1))) - 1)
+        else:
+            self.K32 = -(-K // 2)
+            self._top32 = np.int64(_WORD_MASK)
+        # Uniform sampling draws the top limb to the bit length of q − 1, then rejects >= q.
+        top_bits = (q - 1).bit_length() - LIMB_BITS * (K - 1)
+        self._draw_top = (1 << max(top_bits, 0)) - 1
+        tmax = 2 * K + 14
         self.table = np.array(
-            [_int_limbs(pow(2, LIMB_BITS * t, q), self.K) for t in range(self._tmax)],
-            dtype=np.float64,
+            [_int_limbs(pow(2, LIMB_BITS * t, q), K) for t in range(tmax)], dtype=np.float64
         )
         self.limb_weights = np.array(
-            [2.0 ** (LIMB_BITS * t) for t in range(self._tmax)], dtype=np.float64
+            [2.0 ** (LIMB_BITS * t) for t in range(tmax)], dtype=np.float64
         )
+        self._wts = np.ascontiguousarray(self.limb_weights[:K])
         self.q_float = float(q)
         self.q_low64 = np.uint64(q % (1 << 64))
         self.half_ceil = (q + 1) // 2
+        self._fold_cache: dict[tuple[int, int], F64] = {}
+        self._lme_cache: dict[int, F64] = {}
 
-    # -- representation helpers ------------------------------------------------------------
-    @staticmethod
-    def _normalize(x: I64) -> I64:
-        """Carry-propagate so every limb but the last is in [0, 2^16); the last keeps sign."""
-        x = x.copy()
-        for t in range(x.shape[-1] - 1):
-            c = x[..., t] >> LIMB_BITS
-            x[..., t] &= LIMB_MASK
-            x[..., t + 1] += c
-        return x
+    # -- reduction --------------------------------------------------------------------------
+    def _fold_matrix(self, pieces: int, cols: int) -> F64:
+        """W (pieces·cols, K): row (s, t) holds the limbs of 2^(16(s+t)) mod q."""
+        key = (pieces, cols)
+        w = self._fold_cache.get(key)
+        if w is None:
+            rows = [
+                _int_limbs(pow(2, LIMB_BITS * (s + t), self.q), self.K)
+                for s in range(pieces)
+                for t in range(cols)
+            ]
+            w = np.array(rows, dtype=np.float64).reshape(pieces * cols, self.K)
+            self._fold_cache[key] = w
+        return w
 
-    def _pad(self, x: I64, total: int) -> I64:
-        if x.shape[-1] >= total:
-            return x
-        pad = np.zeros((*x.shape[:-1], total - x.shape[-1]), dtype=np.int64)
-        return np.concatenate([x, pad], axis=-1)
+    def _split_fold(self, z: I64, bits: int) -> F64:
+        """Exact float limbs y (M, K), |y| < 2^44, ≡ Σ z_t 2^(16t) (mod q), for |z_t| < 2^bits."""
+        rows, cols = z.shape
+        pieces = max(1, -(-bits // LIMB_BITS))
+        if pieces * cols >= 1 << 12:  # keeps |y| < pieces·cols·2^32 < 2^44
+            raise ParameterError(f"limb vector of {cols} limbs is too long to fold exactly")
+        w = self._fold_matrix(pieces, cols)
+        if pieces == 1:
+            return z.astype(np.float64) @ w
+        f = np.empty((rows, pieces, cols), dtype=np.float64)
+        f[:, 0, :] = z & LIMB_MASK
+        for s in range(1, pieces - 1):
+            f[:, s, :] = (z >> (LIMB_BITS * s)) & LIMB_MASK
+        f[:, -1, :] = z >> (LIMB_BITS * (pieces - 1))  # signed top piece, |.| <= 2^16
+        return f.reshape(rows, pieces * cols) @ w
 
-    def _canon_small(self, x: I64) -> I64:
-        """Canonicalise a limb vector whose value lies in (-q, 2q)."""
-        x = self._normalize(self._pad(x, self.K + 1))
+    def _canon_f(self, y: F64) -> I64:
+        """Canonical limbs (M, K) of exact float limb vectors y (M, K) with |y| < 2^44."""
+        # |Σ y_t 2^(16t)| < 2^44·q, so the float quotient is within 0.02 of the true one and
+        # floor() is off by at most one: r below lies in [−q, 2q).
+        k = np.floor((y @ self._wts) / self.q_float).astype(np.int64)
+        r = y.astype(np.int64)
+        r -= k[:, None] * self._qk
+        _carry(r)
+        self._fix(r)
+        return r
+
+    def _fix(self, r: I64) -> None:
+        """Bring normalised rows (M, K) with values in [−q, 2q) into [0, q) in place."""
+        top = r[:, -1]
+        cand = np.flatnonzero((top < 0) | (top >= self._qk_list[-1]))
+        if cand.size == 0:
+            return
+        sub = r[cand]
+        corr = self._ge_q(sub).astype(np.int64) - (sub[:, -1] < 0)
+        sub -= corr[:, None] * self._qk
+        _carry(sub)
+        r[cand] = sub
+
+    def _ge_q(self, rows: npt.NDArray, top_mask: int | None = None) -> npt.NDArray[np.bool_]:
+        """value(row) >= q for rows (M, K) of limbs (lower limbs in [0, 2^16)), exactly."""
+        b = self._qk_list
+        t = self.K - 1
+        col = rows[:, t] if top_mask is None else rows[:, t] & top_mask
+        res = col > b[t]
+        tie = np.flatnonzero(col == b[t])
+        # Ties on the top limb are rare; resolve them limb by limb on the shrinking subset.
+        while tie.size and t > 0:
+            t -= 1
+            col = rows[tie, t]
+            res[tie] = col > b[t]
+            tie = tie[col == b[t]]
+        res[tie] = True  # equal to q in every limb
+        return res
+
+    def _reduce(self, z: I64, bits: int = 62) -> I64:
+        """Canonical limbs of Σ z_t 2^(16t) mod q for int64 limbs (..., T), |z_t| < 2^bits."""
+        lead, cols = z.shape[:-1], z.shape[-1]
+        z2 = z.reshape(-1, cols)
         if self.pow2:
-            return self._mask_pow2(x)
-        neg = x[..., -1] < 0
-        if neg.any():
-            x = self._normalize(x + neg[..., None] * self._pad(self.q_limbs, x.shape[-1]))
-        d = self._normalize(x - self._pad(self.q_limbs, x.shape[-1]))
-        ge = d[..., -1] >= 0  # no borrow out of the top: x >= q
-        x = np.where(ge[..., None], d, x)
-        return np.ascontiguousarray(x[..., : self.K])
+            # 2^(16t) ≡ 0 for t >= K: drop those limbs, carry, mask the top.
+            x = np.zeros((z2.shape[0], self.K), dtype=np.int64)
+            x[:, : min(cols, self.K)] = z2[:, : self.K]
+            _carry(x)
+            x[:, -1] &= self.top_mask
+            return x.reshape((*lead, self.K))
+        return self._canon_f(self._split_fold(z2, bits)).reshape((*lead, self.K))
 
-    def _mask_pow2(self, x: I64) -> I64:
-        out = np.ascontiguousarray(x[..., : self.K])
-        out[..., -1] &= self.top_mask
-        return out
-
-    def _reduce(self, x: I64) -> I64:
-        """Canonicalise arbitrary signed limb vectors (|limb| < 2^62) into [0, q)."""
-        x = self._normalize(self._pad(x, x.shape[-1] + _PAD))
+    def _canon_small(self, z: I64) -> I64:
+        """Canonicalise limb vectors (a fresh array) whose value lies in (−q, 2q)."""
+        lead = z.shape[:-1]
+        x = z.reshape(-1, self.K)
+        _carry(x)
         if self.pow2:
-            return self._mask_pow2(x)
+            x[:, -1] &= self.top_mask
+            return x.reshape((*lead, self.K))
+        corr = self._ge_q(x).astype(np.int64) - (x[:, -1] < 0)
+        if corr.any():
+            x -= corr[:, None] * self._qk
+            _carry(x)
+        return x.reshape((*lead, self.K))
+
+    # -- sampling ---------------------------------------------------------------------------
+    def _uniform_u16(self, n: int, rng: CryptoRng) -> U16:
+        """n uniform elements as uint16 limbs (n, K), drawing exactly what ``uniform`` draws."""
         K = self.K
-        while x.shape[-1] > K + 1:
-            high = x[..., K:].astype(np.float64)
-            folded = high @ self.table[K : x.shape[-1]]
-            low = x[..., :K] + folded.astype(np.int64)
-            x = self._normalize(self._pad(low, K + _PAD))
-            # Trim limbs that are zero everywhere so the loop ends.
-            nz = np.flatnonzero(np.any(x != 0, axis=tuple(range(x.ndim - 1))))
-            keep = max(K + 1, int(nz[-1]) + 1 if nz.size else K + 1)
-            if keep >= x.shape[-1]:
-                break
-            x = x[..., :keep]
-        # Value now < ~2^(16(K+1)): subtract ⌊value/q⌋·q estimated in float, then fix by ±q.
-        n = x.shape[-1]
-        approx = x.astype(np.float64) @ self.limb_weights[:n]
-        k = np.floor(approx / self.q_float).astype(np.int64)
-        x = x - k[..., None] * self._pad(self.q_limbs, n)
-        x = self._normalize(self._pad(x, n + 1))
-        for _ in range(2):
-            neg = x[..., -1] < 0
-            x = self._normalize(x + neg[..., None] * self._pad(self.q_limbs, x.shape[-1]))
-            d = self._normalize(x - self._pad(self.q_limbs, x.shape[-1]))
-            x = np.where((d[..., -1] >= 0)[..., None], d, x)
-        return np.ascontiguousarray(x[..., :K])
+        if self.pow2:
+            x = _keystream(rng, n * K, 2).reshape(n, K)
+            if int(self.top_mask) != LIMB_MASK:
+                x[:, -1] &= np.uint16(self.top_mask)
+            return x
+        tm = self._draw_top
+        if n == 0:
+            return np.zeros((0, K), dtype=np.uint16)
+        got: list[U16] = []
+        have = 0
+        while have < n:
+            # Rounds of 2·(missing) + 16 candidates; every candidate of a round is drawn
+            # (the stream must not depend on where acceptance happens to stop).
+            m = 2 * (n - have) + 16
+            for s in range(0, m, _SAMPLE_BLOCK):
+                cnt = min(_SAMPLE_BLOCK, m - s)
+                c = _keystream(rng, cnt * K, 2).reshape(cnt, K)
+                ok = c[~self._ge_q(c, top_mask=tm)]
+                got.append(ok)
+                have += ok.shape[0]
+        x = (got[0] if len(got) == 1 else np.concatenate(got))[:n]
+        x[:, -1] &= np.uint16(tm)
+        return x
 
     # -- Ring API -------------------------------------------------------------------------
     def zeros(self, shape: tuple[int, ...]) -> Elems:
@@ -321,8 +577,11 @@ class LimbRing(Ring):
 
     def from_signed(self, x: I64) -> Elems:
         x = np.asarray(x, dtype=np.int64)
-        limbs = np.stack([(x >> (LIMB_BITS * t)) & LIMB_MASK for t in range(3)] + [x >> 48], -1)
-        return self._reduce(limbs)
+        z = np.empty((*x.shape, 4), dtype=np.int64)
+        for t in range(3):
+            z[..., t] = (x >> (LIMB_BITS * t)) & LIMB_MASK
+        z[..., 3] = x >> 48
+        return self._reduce(z, LIMB_BITS)
 
     def from_ints(self, values: object) -> Elems:
         arr = np.array(values, dtype=object)
@@ -339,60 +598,249 @@ class LimbRing(Ring):
 
     def uniform(self, shape: tuple[int, ...], rng: CryptoRng) -> Elems:
         n = math.prod(shape)
-        if self.pow2:
-            x = rng.uint16(n * self.K).reshape(n, self.K).astype(np.int64)
-            x[:, -1] &= self.top_mask
-            return x.reshape((*shape, self.K))
-        top_bits = (self.q - 1).bit_length() - LIMB_BITS * (self.K - 1)
-        top_mask = np.int64((1 << top_bits) - 1)
-        got: list[I64] = []
-        have = 0
-        while have < n:
-            m = 2 * (n - have) + 16
-            c = rng.uint16(m * self.K).reshape(m, self.K).astype(np.int64)
-            c[:, -1] &= top_mask
-            d = self._normalize(self._pad(c, self.K + 1) - self.q_limbs)
-            ok = c[d[:, -1] < 0]  # exact rejection: keep candidates < q
-            got.append(ok)
-            have += ok.shape[0]
-        return np.concatenate(got)[:n].reshape((*shape, self.K))
+        return self._uniform_u16(n, rng).astype(np.int64).reshape((*shape, self.K))
 
     def add(self, a: Elems, b: Elems) -> Elems:
-        return self._canon_small(a + b)
+        return self._canon_small(np.add(a, b, dtype=np.int64))
 
     def sub(self, a: Elems, b: Elems) -> Elems:
-        return self._canon_small(a - b)
+        return self._canon_small(np.subtract(a, b, dtype=np.int64))
 
     def mul_small(self, x: Elems, s: I64 | int) -> Elems:
         s = np.asarray(s, dtype=np.int64)
-        s_limbs = [(s >> (LIMB_BITS * t)) & LIMB_MASK for t in range(3)] + [s >> 48]
         shape = np.broadcast_shapes(x.shape[:-1], s.shape)
-        out = np.zeros((*shape, self.K + 4), dtype=np.int64)
-        xb = np.broadcast_to(x, (*shape, self.K))
-        for j, sj in enumerate(s_limbs):
-            out[..., j : j + self.K] += xb * np.asarray(sj)[..., None]
-        return self._reduce(out)
+        smax = max(int(s.max()), -int(s.min())) if s.size else 0
+        pieces = _n_limbs(smax)  # signed top piece: |s >> 16(P−1)| <= 2^16
+        K = self.K
+        out = np.zeros((*shape, K + pieces - 1), dtype=np.int64)
+        xb = np.broadcast_to(x, (*shape, K))
+        for j in range(pieces):
+            sj = s >> (LIMB_BITS * j)
+            if j < pieces - 1:
+                sj = sj & LIMB_MASK
+            out[..., j : j + K] += xb * sj[..., None]
+        return self._reduce(out, 2 * LIMB_BITS + 3)
+
+    # -- keys and products ------------------------------------------------------------------
+    def prepare_key(self, key: Elems | I64, small: bool) -> _LimbKey:
+        K = self.K
+        if small:
+            s = np.asarray(key, dtype=np.int64).reshape(-1)
+            n = s.shape[0]
+            smax = max(int(s.max()), -int(s.min())) if n else 0
+            bound16 = n * LIMB_MASK * smax
+            if bound16 < _EXACT:
+                s16 = np.zeros((n, K, K), dtype=np.float64)
+                for i in range(K):
+                    s16[:, i, i] = s
+                s32: F64 | None = None
+                bound32 = n * _WORD_MASK * smax
+                if K % 2 == 0 and bound32 < _EXACT:
+                    s32 = np.zeros((n, K // 2, K // 2), dtype=np.float64)
+                    for w in range(K // 2):
+                        s32[:, w, w] = s
+                    s32 = s32.reshape(n * K // 2, K // 2)
+                return _LimbKey(
+                    s16.reshape(n * K, K), bound16.bit_length() + 1, s32, bound32.bit_length() + 1
+                )
+            key = self.from_signed(s)  # too large for the small-key products: use limbs
+        sk = np.asarray(key, dtype=np.int64)
+        n = sk.shape[0]
+        big = np.zeros((n, K, 2 * K - 1), dtype=np.float64)
+        for i in range(K):
+            big[:, i, i : i + K] = sk
+        bound = n * K * LIMB_MASK * LIMB_MASK  # < 2^53 for N·K < 2^21
+        if bound >= _EXACT:
+            raise ParameterError(f"key of length {n} is too long for exact limb products")
+        return _LimbKey(big.reshape(n * K, 2 * K - 1), bound.bit_length() + 1, None, 0)
+
+    def _key_product(self, a: Elems, plan: _LimbKey) -> tuple[F64, int]:
+        """Unreduced A·sk (M, T) as exact floats, for rows a (..., N, K), and its bit bound."""
+        n, K = a.shape[-2:]
+        rows = a.reshape(-1, n * K)  # a view even for the A part of [b, A] rows
+        return _rows_matmul(rows, plan.s16), plan.bits16
 
     def dot(self, a: Elems, key: Elems | I64, small_key: bool) -> Elems:
-        af = np.swapaxes(a, -1, -2).astype(np.float64)  # (..., K, N)
-        if small_key:
-            prod = af @ np.asarray(key, dtype=np.float64)  # (..., K): |Σ| < N·2^16·|key|
-            return self._reduce(prod.astype(np.int64))
-        kf = np.asarray(key, dtype=np.float64)  # (N, K)
-        p = af @ kf  # (..., K, K), entries < N·2^32 < 2^53
-        K = self.K
-        out = np.zeros((*p.shape[:-2], 2 * K), dtype=np.int64)
-        pi = p.astype(np.int64)
-        for i in range(K):
-            out[..., i : i + K] += pi[..., i, :]
-        return self._reduce(out)
+        return self.dot_prepared(a, self.prepare_key(key, small_key))
 
+    def dot_prepared(self, a: Elems, plan: object) -> Elems:
+        assert isinstance(plan, _LimbKey)
+        p, bits = self._key_product(a, plan)
+        return self._reduce(p.astype(np.int64), bits).reshape((*a.shape[:-2], self.K))
+
+    def _lme_matrix(self, lscale: int) -> F64:
+        """(8, T0): [16-bit pieces of m | pieces of e] times it is L·m + e as limbs."""
+        mat = self._lme_cache.get(lscale)
+        if mat is None:
+            ll = _int_limbs(lscale, _n_limbs(lscale))
+            cols = 4 + len(ll) - 1
+            mat = np.zeros((8, cols), dtype=np.float64)
+            for s in range(4):
+                mat[s, s : s + len(ll)] = ll
+                mat[4 + s, s] = 1.0
+            self._lme_cache[lscale] = mat
+        return mat
+
+    def enc_rows(
+        self,
+        shape: tuple[int, ...],
+        n: int,
+        plan: object,
+        m: I64,
+        lscale: int,
+        errors: ErrorSampler,
+        rng: CryptoRng,
+    ) -> Elems:
+        assert isinstance(plan, _LimbKey)
+        K = self.K
+        count = math.prod(shape)
+        a16 = self._uniform_u16(count * n, rng)  # same draws as uniform((*shape, n))
+        e = np.asarray(errors(count), dtype=np.int64).reshape(count)
+        out = np.empty((count, n + 1, K), dtype=np.int64)
+        out[:, 1:, :] = a16.reshape(count, n, K)
+        flat = a16.reshape(count, n * K)
+        if plan.s32 is not None:
+            # Pairs of 16-bit limbs are the 32-bit words of the same entry: half the floats.
+            p32 = _rows_matmul(flat.view(np.uint32), plan.s32)
+            p = np.zeros((count, K), dtype=np.float64)
+            p[:, 0::2] = p32
+            bits = plan.bits32
+        else:
+            p = _rows_matmul(flat, plan.s16)
+            bits = plan.bits16
+        # L·m + e from 16-bit pieces of m and e: exact floats below 2^35.
+        me = np.stack([np.asarray(m, dtype=np.int64).reshape(count), e], axis=1)
+        pieces = me[..., None] >> np.array([0, 16, 32, 48], dtype=np.int64)
+        pieces[..., :3] &= LIMB_MASK
+        lme = pieces.reshape(count, 8).astype(np.float64) @ self._lme_matrix(lscale)
+        cols = max(p.shape[1], lme.shape[1])
+        z = np.zeros((count, cols), dtype=np.float64)
+        z[:, : p.shape[1]] -= p
+        z[:, : lme.shape[1]] += lme
+        out[:, 0, :] = self._reduce(z.astype(np.int64), max(bits, 35) + 1)
+        return out.reshape((*shape, n + 1, K))
+
+    def phase(self, c: Elems, plan: object) -> Elems:
+        assert isinstance(plan, _LimbKey)
+        p, bits = self._key_product(c[..., 1:, :], plan)
+        p[:, : self.K] += c[..., 0, :].reshape(-1, self.K)
+        return self._reduce(p.astype(np.int64), bits + 1).reshape(c.shape[:-2] + (self.K,))
+
+    def phase_round(
+        self, c: Elems, plan: object, lscale: int, p: int
+    ) -> tuple[I64, I64]:
+        assert isinstance(plan, _LimbKey)
+        self._check_round(lscale, p)
+        lead = c.shape[:-2]
+        if self.pow2:
+            x = self.phase(c, plan).reshape(-1, self.K)
+        else:
+            pr, bits = self._key_product(c[..., 1:, :], plan)
+            pr[:, : self.K] += c[..., 0, :].reshape(-1, self.K)
+            y = self._split_fold(pr.astype(np.int64), bits + 1)
+            # Any representative works (rounding commutes with adding multiples of q = L·p):
+            # subtract the nearest multiple of q so that |x| <= 0.51·q, no exact compare needed.
+            j = np.rint((y @ self._wts) / self.q_float).astype(np.int64)
+            x = y.astype(np.int64)
+            x -= j[:, None] * self._qk
+            _carry(x)
+        m, e = self._round_core(x, lscale, p)
+        return m.reshape(lead), e.reshape(lead)
+
+    # -- digits -----------------------------------------------------------------------------
     def digits(self, x: Elems, base: int, count: int, balanced: bool) -> I64:
+        q = self.q
+        if base < 2 or count < 1 or base**count < q:
+            return self._digits_legacy(x, base, count, balanced)
+        lead = x.shape[:-1]
+        K = self.K
+        x2 = x.reshape(-1, K)
+        rows = x2.shape[0]
+        # Balanced digits in [half − B, half) are the unsigned digits of x + H minus off,
+        # H = off·Σ B^i: the carries of the sequential rule become one exact addition.
+        off = base - (base + 1) // 2 if balanced else 0
+        if off:
+            h = off * (base**count - 1) // (base - 1)
+            bound = q - 1 + h
+            T = _n_limbs(bound)
+            v = np.zeros((rows, T), dtype=np.int64)
+            v[:, :K] = x2
+            v += np.array(_int_limbs(h, T), dtype=np.int64)
+            _carry(v)
+        else:
+            bound = q - 1
+            T = K
+            v = np.array(x2, dtype=np.int64, copy=True)
+        bits = base.bit_length() - 1
+        if base == 1 << bits and LIMB_BITS % bits == 0:
+            d = self._digits_bits(v, bits, count)
+        else:
+            d = self._digits_longdiv(v, bound, base, count)
+        if off:
+            if base**count == q:
+                # The carry out of the top digit is a multiple of base^count = q ≡ 0: drop it.
+                d[:, -1] %= base
+            d -= off
+        return d.reshape((*lead, count))
+
+    @staticmethod
+    def _digits_bits(v: I64, bits: int, count: int) -> I64:
+        """Digits 0..count−2 of v (M, T) in base 2^bits, and floor(v / B^(count−1)) last."""
+        rows, T = v.shape
+        per = LIMB_BITS // bits
+        if per == 1:
+            sl = v
+        else:
+            shifts = np.arange(0, LIMB_BITS, bits, dtype=np.int64)
+            sl = ((v[:, :, None] >> shifts) & ((1 << bits) - 1)).reshape(rows, T * per)
+        total = sl.shape[1]
+        d = np.zeros((rows, count), dtype=np.int64)
+        d[:, : min(count, total)] = sl[:, :count]
+        # The quotient above digit count−1 is < 2B (v < 2·B^count): at most one more slice.
+        if total > count:
+            d[:, -1] += sl[:, count] << bits
+        return d
+
+    @staticmethod
+    def _digits_longdiv(v: I64, bound: int, base: int, count: int) -> I64:
+        """Digits 0..count−2 of v (M, T; v <= bound) in base B, and floor(v / B^(count−1))."""
+        rows = v.shape[0]
+        d = np.empty((rows, count), dtype=np.int64)
+        c_max = max(1, int(47 / math.log2(base)))
+        while base**c_max >= 1 << 47:  # chunk·2^16 stays below 2^63
+            c_max -= 1
+        pos, need = 0, count - 1
+        while need > 0 and bound >= 1 << 62:
+            c = min(c_max, need)
+            chunk = base**c
+            T = _n_limbs(bound)
+            r = np.zeros(rows, dtype=np.int64)
+            for t in range(T - 1, -1, -1):
+                qt, r = np.divmod((r << LIMB_BITS) + v[:, t], chunk)
+                v[:, t] = qt
+            d[:, pos : pos + c] = (r[:, None] // np.array([base**i for i in range(c)])) % base
+            pos += c
+            need -= c
+            bound //= chunk
+        val = np.zeros(rows, dtype=np.int64)
+        for t in range(_n_limbs(bound)):
+            val += v[:, t] << (LIMB_BITS * t)
+        while need > 0:
+            c = min(c_max, need)
+            val, r = np.divmod(val, base**c)
+            d[:, pos : pos + c] = (r[:, None] // np.array([base**i for i in range(c)])) % base
+            pos += c
+            need -= c
+        d[:, -1] = val
+        return d
+
+    def _digits_legacy(self, x: Elems, base: int, count: int, balanced: bool) -> I64:
+        """Digit by digit with carries: any count, including base^count < q (truncated)."""
         c = max(1, int((62 - LIMB_BITS) / math.log2(base)))
         while base**c * (1 << LIMB_BITS) >= 1 << 62:
             c -= 1
         chunk = base**c
-        rem = x.copy()
+        rem = np.array(x, dtype=np.int64, copy=True)
         n_chunks = -(-count // c)
         parts = []
         pows = np.array([base**i for i in range(c)], dtype=np.int64)
@@ -408,45 +856,123 @@ class LimbRing(Ring):
             _balance(d, base, exact_wrap=base**count == self.q)
         return d
 
+    # -- ×_C ----------------------------------------------------------------------------------
     def combine(self, d: I64, m: Elems) -> Elems:
         mf = m if m.dtype == np.float64 else m.astype(np.float64)
         shape = mf.shape  # (..., R, C, K)
         r, c, k = shape[-3:]
         prod = d.astype(np.float64)[..., None, :] @ mf.reshape((*shape[:-3], r, c * k))
-        return self._reduce(prod[..., 0, :].reshape((*shape[:-3], c, k)).astype(np.int64))
+        lead = prod.shape[:-2]
+        dmax = max(int(d.max()), -int(d.min())) if d.size else 0
+        bits = (r * dmax * LIMB_MASK).bit_length() + 1
+        z = prod[..., 0, :].reshape((*lead, c, k)).astype(np.int64)
+        return self._reduce(z, bits)
 
-    def round_div(self, x: Elems, lscale: int, p: int) -> tuple[I64, I64]:
+    def pack_matrix(self, m: Elems, digit_max: int) -> _Packed | None:
+        rows, cols, K = m.shape[-3:]
+        # Σ_r d_r·word < R·digit_max·2^32 must fit int64 once the digit pieces are recombined.
+        if rows * max(digit_max, 1) * _WORD_MASK >= 1 << 62:
+            return None
+        piece_bits = 0
+        while rows * (1 << (piece_bits + 1)) * _WORD_MASK < _EXACT:
+            piece_bits += 1
+        if piece_bits < 4:
+            return None
+        u = np.zeros((*m.shape[:-1], 2 * self.K32), dtype=np.uint16)
+        u[..., :K] = m
+        words = u.view(np.uint32).astype(np.float64)  # (..., R, C, K32), exact
+        return _Packed(
+            words.reshape((*m.shape[:-3], rows, cols * self.K32)), m, rows, cols, piece_bits
+        )
+
+    def combine_packed(self, d: I64, packed: object) -> Elems:
+        assert isinstance(packed, _Packed)
+        rows, cols, b = packed.rows, packed.cols, packed.piece_bits
+        dmax = max(int(d.max()), -int(d.min())) if d.size else 0
+        if rows * dmax * _WORD_MASK >= 1 << 62:
+            return self.combine(d, packed.data)
+        # Pieces of b bits (top one signed) keep each product's partial sums below 2^53.
+        n_pieces = 1
+        while dmax >> (b * n_pieces):
+            n_pieces += 1
+        if n_pieces == 1:
+            res = d.astype(np.float64)[..., None, :] @ packed.words
+            w = res[..., 0, :].astype(np.int64)
+        else:
+            x = np.empty((*d.shape[:-1], n_pieces, d.shape[-1]), dtype=np.float64)
+            for i in range(n_pieces - 1):
+                x[..., i, :] = (d >> (b * i)) & ((1 << b) - 1)
+            x[..., -1, :] = d >> (b * (n_pieces - 1))
+            ri = (x @ packed.words).astype(np.int64)
+            w = ri[..., 0, :]
+            for i in range(1, n_pieces):
+                w += ri[..., i, :] << (b * i)
+        lead = w.shape[:-1]
+        w = w.reshape(-1, cols, self.K32)
+        bits = (rows * dmax * _WORD_MASK).bit_length() + 1
+        return self._from_words32(w, bits).reshape((*lead, cols, self.K))
+
+    def _from_words32(self, w: I64, bits: int) -> I64:
+        """Canonical limbs (M, C, K) of 32-bit-word vectors w (M, C, K32), |w| < 2^bits."""
+        K, K32 = self.K, self.K32
+        if self.pow2:
+            for j in range(K32 - 1):
+                c = w[..., j] >> 32
+                w[..., j] &= _WORD_MASK
+                w[..., j + 1] += c
+            w[..., -1] &= self._top32
+            # Canonical 32-bit words, little-endian: their uint16 halves are the limbs.
+            limbs = w.astype(np.uint32).view(np.uint16)[..., :K]
+            return limbs.astype(np.int64)
+        m_, c_ = w.shape[:2]
+        z = np.zeros((m_ * c_, 2 * K32), dtype=np.int64)
+        z[:, 0::2] = w.reshape(m_ * c_, K32)
+        return self._canon_f(self._split_fold(z, bits)).reshape(m_, c_, K)
+
+    # -- Dec --------------------------------------------------------------------------------
+    def _check_round(self, lscale: int, p: int) -> None:
         if lscale >= 1 << 60 or (p > 1 << 52 and self.q >= 1 << 112):
             raise ParameterError(
                 f"exact Dec on the limb path needs L < 2^60 and (p <= 2^52 or q < 2^112); "
                 f"got L = {lscale}, p = {p}"
             )
-        hi = self._normalize(
-            self._pad(x - np.array(_int_limbs(self.half_ceil, self.K)), self.K + 1)
-        )
-        flag = (hi[..., -1] >= 0).astype(np.int64)  # x >= q/2: centred value is x − q
-        approx = x.astype(np.float64) @ self.limb_weights[: self.K] - flag * self.q_float
+
+    def _round_core(self, x: I64, lscale: int, p: int) -> tuple[I64, I64]:
+        """m = ⌈x/L⌋ (half up) centred in Z_p and x − L·m, for normalised rows x (M, K).
+
+        x is any representative of the phase with |x| <= q (lower limbs in [0, 2^16), top
+        signed): m is the same mod p and the noise the same for every representative.
+        """
+        K = self.K
+        approx = x.astype(np.float64) @ self._wts
         m = np.floor(approx / float(lscale) + 0.5).astype(np.int64)
-        # The true residual is small, so computing it mod 2^64 is exact.
-        xl = np.zeros(x.shape[:-1], dtype=np.uint64)
-        for t in range(min(4, self.K)):
-            xl += x[..., t].astype(np.uint64) << np.uint64(LIMB_BITS * t)
-        lu = np.uint64(lscale)
-        r = (xl - flag.astype(np.uint64) * self.q_low64 - m.astype(np.uint64) * lu).view(np.int64)
-        # m's float estimate is off by up to p·2^-52; one exact correction step removes that.
+        # The true residual x − m·L is small (m's float error is at most p·2^-50), so it is
+        # exact when computed mod 2^64.
+        low = x[:, 0].astype(np.uint64)
+        for t in range(1, min(4, K)):
+            low += x[:, t].astype(np.uint64) << np.uint64(LIMB_BITS * t)
+        r = (low - m.astype(np.uint64) * np.uint64(lscale)).view(np.int64)
         delta = np.floor(r.astype(np.float64) / float(lscale) + 0.5).astype(np.int64)
-        m = m + delta
-        r = r - delta * np.int64(lscale)
+        m += delta
+        r -= delta * np.int64(lscale)
         for _ in range(2):
             up = 2 * r >= lscale
-            m = m + up
-            r = r - up * lscale
+            m += up
+            r -= up * np.int64(lscale)
             down = 2 * r < -lscale
-            m = m - down
-            r = r + down * lscale
-        m = np.where(2 * m >= p, m - p, m)
-        return m.astype(np.int64), r.astype(np.int64)
+            m -= down
+            r += down * np.int64(lscale)
+        h = p // 2
+        m = (m + h) % p - h
+        return m, r
 
+    def round_div(self, x: Elems, lscale: int, p: int) -> tuple[I64, I64]:
+        self._check_round(lscale, p)
+        lead = x.shape[:-1]
+        m, r = self._round_core(np.asarray(x, dtype=np.int64).reshape(-1, self.K), lscale, p)
+        return m.reshape(lead), r.reshape(lead)
+
+    # -- bytes ------------------------------------------------------------------------------
     def to_bytes(self, x: Elems) -> bytes:
         return np.ascontiguousarray(x, dtype="<u2").tobytes()
 
@@ -456,14 +982,18 @@ class LimbRing(Ring):
             raise ModulusRangeError(
                 f"expected {self.width * n} bytes for shape {shape}, got {len(data)}"
             )
-        x = np.frombuffer(data, dtype="<u2").astype(np.int64).reshape((*shape, self.K))
-        d = self._normalize(self._pad(x, self.K + 1) - self.q_limbs)
-        bad = d[..., -1] >= 0
+        u = np.frombuffer(data, dtype="<u2").reshape(n, self.K)
+        if self._full:
+            bad = np.zeros(n, dtype=bool)
+        elif self.pow2:
+            bad = u[:, -1] > int(self.top_mask)
+        else:
+            bad = self._ge_q(u)
         if bad.any():
-            idx = int(np.flatnonzero(bad.reshape(-1))[0])
-            value = self.to_ints(x.reshape(-1, self.K)[idx : idx + 1])[0]
+            idx = int(np.flatnonzero(bad)[0])
+            value = self.to_ints(u[idx : idx + 1].astype(np.int64))[0]
             raise ModulusRangeError(f"entry {idx} = {value} lies outside Z_q, q = {self.q}")
-        return x
+        return u.astype(np.int64).reshape((*shape, self.K))
 
     def check(self, x: Elems) -> None:
         if not isinstance(x, np.ndarray) or x.dtype != np.int64 or x.shape[-1:] != (self.K,):

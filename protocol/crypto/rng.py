@@ -93,7 +93,9 @@ class CryptoRng:
         """``count`` integers uniform in [-bound, bound]."""
         return self.uniform_below(2 * bound + 1, count) - bound
 
-    def discrete_gaussian(self, sigma: float, count: int, tail: float = 12.0) -> npt.NDArray[np.int64]:
+    def discrete_gaussian(
+        self, sigma: float, count: int, tail: float = 12.0
+    ) -> npt.NDArray[np.int64]:
         """``count`` samples of the discrete Gaussian D_{Z,σ} cut at ±⌈tail·σ⌉, by rejection.
 
         Candidates are uniform integers in the cut range, accepted with probability
