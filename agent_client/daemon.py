@@ -205,7 +205,10 @@ class EdgeClient:
             "congestion_control": zenoh.CongestionControl.BLOCK,
             "reliability": zenoh.Reliability.RELIABLE,
         }
-        self._step_pub = session.declare_publisher(K.step_key(fleet, agent_id), **opts)
+        # express: send at once instead of waiting to fill a batch (halves the round trip here).
+        self._step_pub = session.declare_publisher(
+            K.step_key(fleet, agent_id), express=True, **opts
+        )
         self._reg_pub = session.declare_publisher(K.register_key(fleet, agent_id), **opts)
 
     # -- callbacks (zenoh threads) --------------------------------------------------------------
@@ -392,7 +395,7 @@ class StepOutcome:
 
     t: int
     u: npt.NDArray[np.float64]
-    status: Literal["ok", "hold", "stop"]
+    status: Literal["ok", "hold", "stop"]  # the sim-link command status
     latency_ms: float | None  # request published → result received
     compute_ms: float  # measurement received → command ready
     missed: bool
@@ -568,12 +571,17 @@ class AgentDaemon:
             self._last_u = u
             return StepOutcome(t, u, "ok", latency_ms, compute_ms, missed=False)
         self.metrics.missed_deadlines += 1
-        u = self._last_u if cfg.on_deadline == "hold" else np.zeros(2)
+        # On the sim link "hold" means "stand still this step"; holding the last command is
+        # re-sending its velocity as a normal command (a zero-order hold).
+        if cfg.on_deadline == "hold":
+            u, status = self._last_u, "ok"
+        else:
+            u, status = np.zeros(2), "hold"
         log.warning(
             "step %d: no result within the %.0f ms deadline: %s", t, cfg.deadline_s * 1000,
             "holding the last command" if cfg.on_deadline == "hold" else "standing still",
         )  # fmt: skip
-        return StepOutcome(t, u, "hold", latency_ms, compute_ms, missed=True)
+        return StepOutcome(t, u, status, latency_ms, compute_ms, missed=True)
 
     def _after_success(self, m: AgentMeasurement) -> None:
         """Advance the shadow on the same measurement and track the μ̂ difference."""
@@ -673,6 +681,7 @@ class _Inbox:
     cond: threading.Condition = field(default_factory=threading.Condition)
     latest: tuple[S.Measurement, float] | None = None
     done: bool = False
+    done_t: int = 0
     rejected: int = 0
 
 
@@ -692,6 +701,7 @@ class SimLink:
             S.command_key(fleet, robot),
             congestion_control=zenoh.CongestionControl.BLOCK,
             reliability=zenoh.Reliability.RELIABLE,
+            express=True,
         )
         self._subs = [
             session.declare_subscriber(S.measurement_key(fleet, robot), self._on_measurement),
@@ -728,6 +738,7 @@ class SimLink:
         if st.done:
             with self.inbox.cond:
                 self.inbox.done = True
+                self.inbox.done_t = st.t
                 self.inbox.cond.notify_all()
 
     def next_measurement(
@@ -766,7 +777,8 @@ class SimLink:
 
     def leave(self) -> None:
         """Tell the sim this robot stops (also the acknowledgement of the end of the run)."""
-        t = max(0, self.answered_t)
+        with self.inbox.cond:
+            t = max(0, self.answered_t, self.inbox.done_t)
         with self._answers_lock:
             self._answers = {}
         self._cmd_pub.put(S.encode(S.Command(robot=self.robot, t=t, status="stop")))
@@ -793,19 +805,22 @@ def run_agent(daemon: AgentDaemon, link: SimLink) -> None:
         if last_t is not None and msg.t > last_t + 1:
             daemon.metrics.skipped_measurements += msg.t - last_t - 1
         last_t = msg.t
+        m: AgentMeasurement | None = None
         try:
             m = msg.to_agent_measurement()
             outcome = daemon.step(msg.t, m, received)
-        except ProtocolError as exc:
-            log.error("step %d failed: %s", msg.t, exc)
-            outcome = StepOutcome(msg.t, np.zeros(2), "hold", None, 0.0, missed=True)
-            daemon.metrics.missed_deadlines += 1
+        except (ProtocolError, ValueError) as exc:
+            # e.g. the LIDAR lost a neighbour (GraphError) or a value left the encoding's range
+            # (QuantizerError): no command can be computed for this step.
+            log.error("step %d: no command computed: %s", msg.t, exc)
+            outcome = daemon.fallback(msg.t, received)
         link.send(outcome.t, outcome.u, outcome.status)
-        if outcome.latency_ms is not None and not outcome.missed:
+        if outcome.latency_ms is not None:  # late round trips count too: latency is latency
             daemon.metrics.latencies_ms.append(outcome.latency_ms)
         daemon.metrics.compute_ms.append(outcome.compute_ms)
         daemon.metrics.last_t = outcome.t
-        daemon.log_step(outcome, m, msg.time_s)
+        if m is not None:
+            daemon.log_step(outcome, m, msg.time_s)
     if link.done:
         log.info("the sim ended the run after step %s", last_t)
     link.leave()

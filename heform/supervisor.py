@@ -194,7 +194,6 @@ class Supervisor:
 
     def start(self, spec: ChildSpec, *, wait: bool = True) -> Child:
         """Start ``spec``; with ``wait`` block until it is ready (or raise SupervisorError)."""
-        self.say(f"starting {spec.name}")
         log.debug("%s: %s", spec.name, " ".join(spec.argv))
         env = dict(os.environ)
         env.update(spec.env or {})
@@ -220,6 +219,7 @@ class Supervisor:
                 out.close()  # the child holds its own descriptor
         child = Child(spec, proc)
         self.children.append(child)
+        self.say(f"started {spec.name} (pid {proc.pid})")
         if wait:
             if spec.ready is not None:
                 wait_for(
@@ -229,9 +229,7 @@ class Supervisor:
                     alive=child.alive,
                     stop=self.stop_event,
                 )
-            self.say(
-                f"{spec.name} ready (pid {proc.pid}, {time.monotonic() - child.started:.1f} s)"
-            )
+            self.say(f"{spec.name} ready ({time.monotonic() - child.started:.1f} s)")
         return child
 
     def wait_ready(self, condition: Callable[[], bool], timeout_s: float, what: str) -> None:
@@ -257,9 +255,7 @@ class Supervisor:
                 return c
         return None
 
-    def wait_until(
-        self, condition: Callable[[], bool], timeout_s: float | None = None
-    ) -> str:
+    def wait_until(self, condition: Callable[[], bool], timeout_s: float | None = None) -> str:
         """Watch children until ``condition`` holds: 'done', 'failed', 'stopped' or 'timeout'."""
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while True:

@@ -69,6 +69,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=2, metavar="W", help="edge workers")
     parser.add_argument("--pool", choices=("thread", "process"), default="thread")
     parser.add_argument("--seed", type=int, default=0, metavar="S", help="phase/key seed")
+    parser.add_argument(
+        "--live", type=float, default=0.0, metavar="S",
+        help="also run the real system (heform up, real time, paper triangle) for S wall"
+        " seconds and report its deadlines and latency (default 0: skip)",
+    )  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -126,6 +131,7 @@ class SimAgent:
     latencies_ms: list[float] = field(default_factory=list)
     eval_ms: list[float] = field(default_factory=list)
     missed: int = 0
+    ticks: int = 0
     requests: int = 0
     results: int = 0
     errors: int = 0
@@ -203,8 +209,10 @@ class SimAgent:
         """One period: send the next request unless the previous is still unanswered."""
         with self.lock:
             busy = self.outstanding is not None
-            if busy and self.timing:
-                self.missed += 1
+            if self.timing:
+                self.ticks += 1
+                if busy:
+                    self.missed += 1
         if busy:
             return
         seq, data = self.payload()
@@ -334,6 +342,7 @@ def run_case(
         "rate_hz": args.rate,
         "duration_s": args.duration,
         "setup_s": round(setup_s, 2),
+        "ticks": sum(a.ticks for a in agents),
         "requests": sum(a.requests for a in agents),
         "results": sum(a.results for a in agents),
         "missed_deadlines": sum(a.missed for a in agents),
@@ -399,7 +408,7 @@ def run(args: argparse.Namespace) -> int:
             sup.say(
                 f"case {n_agents} x {preset}: p50 {_fmt(res['latency_ms_p50'])} ms,"
                 f" p99 {_fmt(res['latency_ms_p99'])} ms, missed {res['missed_deadlines']}"
-                f" of {res['requests']}"
+                f" of {res['ticks']} deadlines"
             )
             results.append(res)
             sup.stop_child(edge)
@@ -410,6 +419,11 @@ def run(args: argparse.Namespace) -> int:
         return 1
     finally:
         sup.stop_all()
+    if args.live > 0:
+        sup.say(f"live: heform up, real time, {args.live:g} s")
+        live = run_live(args.live)
+        sup.say(f"live: missed {live.get('missed_deadlines')}, p99 {live.get('latency_ms_p99')}")
+        results.append(live)
     report = {
         "kind": "scale",
         "host": {
@@ -426,16 +440,61 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(report, sort_keys=True))
     else:
-        print(f"{'agents':>6} {'preset':>11} {'p50 ms':>8} {'p99 ms':>8} {'eval p50':>9}"
-              f" {'missed':>7} {'target':>22} met")
+        print(
+            f"{'agents':>6} {'preset':>11} {'p50 ms':>8} {'p99 ms':>8} {'eval p50':>9}"
+            f" {'missed':>7} {'target':>22} met"
+        )
         for r in results:
             print(
-                f"{r['agents']:>6} {r['preset']:>11} {_fmt(r['latency_ms_p50']):>8}"
-                f" {_fmt(r['latency_ms_p99']):>8} {_fmt(r['edge_eval_ms_p50']):>9}"
-                f" {r['missed_deadlines']:>7} {r.get('target', '-'):>22}"
-                f" {r.get('met', '-')}"
+                f"{r['agents']:>6} {r['preset']:>11} {_fmt(r.get('latency_ms_p50')):>8}"
+                f" {_fmt(r.get('latency_ms_p99')):>8} {_fmt(r.get('edge_eval_ms_p50')):>9}"
+                f" {r.get('missed_deadlines', '-'):>7} {r.get('target', '-'):>22}"
+                f" {r.get('met', '-')}{' (live)' if r.get('case') == 'live' else ''}"
             )
     return 0
+
+
+def run_live(duration_s: float) -> dict[str, Any]:
+    """The whole system in real time (router, edge, world, 3 agents) via ``heform up``."""
+    import subprocess
+
+    from heform.supervisor import free_port
+
+    port = free_port()
+    argv = [
+        sys.executable, "-m", "heform", "up", "--listen", f"tcp/127.0.0.1:{port}",
+        "--duration", str(duration_s), "--rerun", "off", "--json",
+    ]  # fmt: skip
+    r = subprocess.run(argv, capture_output=True, text=True, timeout=duration_s + 300)
+    out: dict[str, Any] = {
+        "case": "live",
+        "agents": 3,
+        "preset": "paper",
+        "N": 10,
+        "rate_hz": 10.0,
+        "duration_s": duration_s,
+        "exit_code": r.returncode,
+        "target": "no missed deadline",
+    }
+    if r.returncode != 0:
+        out["met"] = False
+        out["error"] = r.stderr[-2000:]
+        return out
+    run = json.loads(r.stdout)
+    out.update(
+        {
+            "requests": run["steps"],
+            "missed_deadlines": run["missed_deadlines"],
+            "latency_ms_p50": run["latency_p50_ms"],
+            "latency_ms_p99": run["latency_p99_ms"],
+            "edge_eval_ms_p50": (run.get("edge") or {}).get("eval_ms_p50"),
+            "edge_eval_ms_p99": (run.get("edge") or {}).get("eval_ms_p99"),
+            "decrypt_errors": run["decrypt_errors"],
+            "compute_ms_p99": max(a["compute_ms_p99"] for a in run["agents"] if a),
+            "met": run["missed_deadlines"] == 0,
+        }
+    )
+    return out
 
 
 def _edge_alive_probe(endpoint: str, fleet: str) -> Any:

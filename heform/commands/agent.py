@@ -6,6 +6,7 @@ import argparse
 import logging
 import sys
 import threading
+import warnings
 from pathlib import Path
 from typing import Final
 
@@ -104,6 +105,11 @@ def run(args: argparse.Namespace) -> int:
     from protocol.crypto.errors import CryptoError
 
     setup_logging(args.log_level, f"agent[{args.id}]")
+    # protocol.crypto.ring reduces mod 2^64 by letting uint64 scalars wrap, on purpose; numpy
+    # warns about every such scalar, which would flood the log.
+    warnings.filterwarnings(
+        "ignore", "overflow encountered", RuntimeWarning, "protocol.crypto.ring"
+    )
     stop = threading.Event()
     install_stop_handlers(stop, log)
     try:

@@ -20,6 +20,7 @@ import sys
 import tempfile
 import threading
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
 
@@ -107,9 +108,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="give up after S wall seconds (default: none in lockstep, duration + 60 otherwise)",
     )  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print the run's metrics as JSON")
-    parser.add_argument(
-        "--verbose", action="store_true", help="show every child's log on stderr"
-    )
+    parser.add_argument("--verbose", action="store_true", help="show every child's log on stderr")
     add_rerun_arguments(parser)
 
 
@@ -267,7 +266,6 @@ def run(args: argparse.Namespace) -> int:
         free_port,
         install_stop_handlers,
         port_accepting,
-        read_json,
         tcp_endpoint,
     )
     from heform.zenoh_config import ZenohConfigError, ZenohOptions, open_session
@@ -321,11 +319,13 @@ def run(args: argparse.Namespace) -> int:
     agent_metrics = [run_dir / f"agent{i + 1}_metrics.json" for i in range(n)]
     for p in (state_path, edge_metrics, *agent_metrics):
         p.unlink(missing_ok=True)
-    logs: dict[str, Path] = {}
+    files = RunFiles(
+        host, port, endpoint, run_dir, keep_dir, state_path, edge_metrics, agent_metrics
+    )
 
     def child(name: str, argv: list[str], **kw: Any) -> ChildSpec:
         log_path = run_dir / f"{name}.log"
-        logs[name] = log_path
+        files.logs[name] = log_path
         return ChildSpec(name=name, argv=argv, log_path=None if args.verbose else log_path, **kw)
 
     level = ["--log-level", "INFO" if args.verbose else "WARNING"]
@@ -416,7 +416,7 @@ def run(args: argparse.Namespace) -> int:
     except SupervisorError as exc:
         sup.say(f"error: {exc}")
         status = "stopped" if stop.is_set() else "failed"
-    except (ZenohConfigError, RerunModeError, OSError) as exc:
+    except (ZenohConfigError, RerunModeError, OSError, RuntimeError) as exc:  # incl. the viewer
         sup.say(f"error: {exc}")
         status = "failed"
     finally:
@@ -424,9 +424,42 @@ def run(args: argparse.Namespace) -> int:
             observer.close()
         failed = sup.failed()
         codes = sup.stop_all()
+        wall = time.monotonic() - started
+    try:
+        return _finish(args, sup, scenario, files, (status, codes, failed, wall), viewer)
+    finally:
         if viewer is not None:
             viewer.stop()
-    wall = time.monotonic() - started
+
+
+@dataclass
+class RunFiles:
+    """Where one run keeps its endpoint, logs, metrics and state."""
+
+    host: str
+    port: int
+    endpoint: str
+    run_dir: Path
+    keep_dir: bool
+    state_path: Path
+    edge_metrics: Path
+    agent_metrics: list[Path]
+    logs: dict[str, Path] = field(default_factory=dict)
+
+
+def _finish(
+    args: argparse.Namespace,
+    sup: Any,
+    scenario: Any,
+    files: RunFiles,
+    outcome: tuple[str, dict[str, int], Any, float],
+    viewer: Any,
+) -> int:
+    """Check how the run ended, aggregate and print its metrics; the exit code."""
+    from heform.supervisor import port_accepting, read_json
+
+    status, codes, failed, wall = outcome
+    host, port, endpoint, run_dir = files.host, files.port, files.endpoint, files.run_dir
     if port_accepting(host, port):
         sup.say(f"warning: something still listens on {endpoint}")
     bad = {k: v for k, v in codes.items() if v != 0}
@@ -434,15 +467,15 @@ def run(args: argparse.Namespace) -> int:
         if failed is not None:
             sup.say(f"{failed.name} exited with code {failed.returncode}")
         sup.say(f"run {status}; exit codes {codes}")
-        for name, path in logs.items():
+        for name, path in files.logs.items():
             if name in bad or (failed is not None and name == failed.name):
                 print(f"--- last lines of {name} ({path}):\n{_tail(path)}", file=sys.stderr)
-        if not keep_dir:
+        if not files.keep_dir:
             sup.say(f"logs kept in {run_dir}")
         return EXIT_INTERRUPTED if status == "stopped" else EXIT_FAILED
 
-    state = read_json(state_path)
-    agents = [read_json(p) for p in agent_metrics]
+    state = read_json(files.state_path)
+    agents = [read_json(p) for p in files.agent_metrics]
     out = aggregate(state, agents, scenario.graph.edge_labels)
     out.update(
         {
@@ -456,7 +489,7 @@ def run(args: argparse.Namespace) -> int:
             "wall_time_s": wall,
             "endpoint": endpoint,
             "exit_codes": codes,
-            "edge": read_json(edge_metrics),
+            "edge": read_json(files.edge_metrics),
             "agents": [None if a is None else _agent_brief(a) for a in agents],
             "sim": None if state is None else {k: state.get(k) for k in SIM_STATE_KEYS},
         }
@@ -465,7 +498,11 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(out, sort_keys=True))
     else:
         _print_table(out)
-    if keep_dir:
+    if viewer is not None and sys.stdin.isatty() and not sup.stop_event.is_set():
+        # Interactive: the run is over but the viewer holds it; keep it up until Ctrl-C.
+        sup.say(f"rerun web viewer still at {viewer.url} — Ctrl-C to quit")
+        sup.stop_event.wait()
+    if files.keep_dir:
         sup.say(f"logs, metrics and state in {run_dir}")
     else:
         shutil.rmtree(run_dir, ignore_errors=True)

@@ -7,7 +7,7 @@ estimating edge Enc(ȳ), Enc(μ̄) with the carried Enc(ξ̄̄); then the edge's
 every one of them on :class:`protocol.crypto.reference.Reference` (lists of Python ints).
 
 It exists to time what the paper's implementation would spend on one control step, and to check
-that it decrypts to the same integers as the vectorised path (:func:`check_against_fast`).
+that it decrypts to the same integers as the vectorised path (:func:`side_by_side`).
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from protocol.control.quantizers import quantize_log, quantize_uniform
 from protocol.crypto.params import ParamSet
 from protocol.crypto.reference import Mat, Reference, Vec
 
-__all__ = ["ReferenceAgent", "ReferenceStep", "check_against_fast"]
+__all__ = ["ReferenceAgent", "ReferenceStep", "SideBySide", "side_by_side"]
 
 # Seed salt so that a ReferenceAgent's stream never equals another seeded stream of a run.
 _SEED_SALT: Final[int] = 0x5EF
@@ -94,7 +94,9 @@ class ReferenceAgent:
         self._c2 = self.ref.enc2(self._sk, int(c2_bar[0]))
         self._one = self.ref.enc2(self._sk, 1)
         self._gain = self.ref.enc2(self._sk, enc.gain_bar(gains))
-        self._xi_ct: dict[int, Vec] = {k: self.ref.enc(self._sk, 0) for k in self.law.estimating_edges}
+        self._xi_ct: dict[int, Vec] = {
+            k: self.ref.enc(self._sk, 0) for k in self.law.estimating_edges
+        }
         self._mu_hat: dict[int, float] = dict.fromkeys(self.law.estimating_edges, 0.0)
 
     def mu_hat(self) -> dict[int, float]:
@@ -144,7 +146,9 @@ class ReferenceAgent:
             res = _EdgeResult(self._chain(c.e, c.z_inv, c.z, self._c1))
             if c.mu is not None and c.y is not None and c.xi is not None:
                 res.compensation = self._chain(c.mu, c.z_inv, c.z, self._c2)
-                res.xi_next = self.ref.add(self.ref.mult(self._one, c.xi), self.ref.mult(self._gain, c.y))
+                res.xi_next = self.ref.add(
+                    self.ref.mult(self._one, c.xi), self.ref.mult(self._gain, c.y)
+                )
             out.append(res)
         return out
 
@@ -179,17 +183,28 @@ class ReferenceAgent:
         )
 
 
-def check_against_fast(
+@dataclass(frozen=True)
+class SideBySide:
+    """Both implementations on the same measurements: agreement and each one's step times."""
+
+    checked: int
+    agree: int
+    fast_seconds: list[float]
+    reference_seconds: list[float]
+
+
+def side_by_side(
     law: AgentLaw,
     params: ParamSet,
     measurements: list[AgentMeasurement],
     seed: int = 0,
-) -> int:
-    """Run the reference and the fast path side by side; return the steps whose integers agree.
+) -> SideBySide:
+    """Step the fast path and the reference on the same measurements; compare every integer.
 
     The fast path's integers are the exact products it expects (``StepPrivate``), and its own
     decryptions are checked against them (``decrypt_errors``); the reference's decryptions must
-    equal the same integers, and the two u_i must be identical.
+    equal the same integers and the two u_i must be identical. Both states start at ξ̄̄ = 0 and
+    see the same inputs, so they stay in step.
     """
     from agent_client.encrypted import EncryptedAgent
     from edge_server.evaluate import evaluate_step
@@ -198,10 +213,15 @@ def check_against_fast(
     fast = EncryptedAgent(law, params, rng=CryptoRng.from_seed(seed))
     ref = ReferenceAgent(law, params, seed=seed)
     agree = 0
+    fast_times: list[float] = []
+    ref_times: list[float] = []
     for m in measurements:
+        t0 = time.perf_counter()
         inputs, private = fast.prepare(m)
         u_fast = fast.finish(evaluate_step(fast.ctx, fast.eval_keys, inputs), private)
+        fast_times.append(time.perf_counter() - t0)
         r = ref.step(m)
+        ref_times.append(r.seconds)
         same = fast.decrypt_errors == 0 and bool(np.array_equal(u_fast, r.u))
         for pe in private.edges:
             same = same and r.gradient[pe.edge] == pe.expect_grad
@@ -209,4 +229,4 @@ def check_against_fast(
                 same = same and r.compensation.get(pe.edge) == pe.expect_comp
                 same = same and r.xi.get(pe.edge) == pe.expect_xi
         agree += int(same)
-    return agree
+    return SideBySide(len(measurements), agree, fast_times, ref_times)

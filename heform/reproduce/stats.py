@@ -121,10 +121,28 @@ def band(traces: F64) -> Band:
     return Band(traces)
 
 
-def band_gap(a: Band, b: Band) -> float:
-    """Largest gap between two bands over time (0 where they intersect; inf where one died)."""
+def band_gap(a: Band, b: Band, slack: int = 0) -> float:
+    """Largest gap between two bands (0 where they intersect; inf where runs of one diverged).
+
+    With ``slack`` = w samples, each band is compared against the other's envelope over
+    [t − w, t + w]: differences in *when* a sampled-data loop does something, smaller than the
+    window, do not count as a gap.
+    """
     both = (a.alive == a.runs) & (b.alive == b.runs)
     if not both.all():
         return math.inf
-    gap = np.maximum(0.0, np.maximum(b.lo - a.hi, a.lo - b.hi))
-    return float(np.max(gap))
+
+    def envelope(x: Band) -> tuple[F64, F64]:
+        if slack <= 0:
+            return x.lo, x.hi
+        lo = np.pad(x.lo, slack, mode="edge")
+        hi = np.pad(x.hi, slack, mode="edge")
+        win = 2 * slack + 1
+        view = np.lib.stride_tricks.sliding_window_view
+        return view(lo, win).min(axis=1), view(hi, win).max(axis=1)
+
+    a_lo, a_hi = envelope(a)
+    b_lo, b_hi = envelope(b)
+    gap_ab = np.maximum(0.0, np.maximum(b.lo - a_hi, a_lo - b.hi))
+    gap_ba = np.maximum(0.0, np.maximum(a.lo - b_hi, b_lo - a.hi))
+    return float(max(np.max(gap_ab), np.max(gap_ba)))

@@ -143,7 +143,7 @@ class Context:
 
     def _range(self, ints: list[int]) -> None:
         half = self.params.p // 2
-        lo = -half if self.params.p % 2 == 0 else -half
+        lo = -half
         hi = self.params.p - half  # exclusive
         for v in ints:
             if not lo <= v < hi:
@@ -161,7 +161,7 @@ class Context:
 
     def _same(self, *cts: Ciphertext | Enc2Ciphertext) -> None:
         for c in cts:
-            if c.params != self.params:
+            if c.params is not self.params and c.params != self.params:
                 raise ParameterMismatchError(
                     f"ciphertext of parameter set {c.params.name!r} used with {self.params.name!r}"
                 )
@@ -293,9 +293,12 @@ class Context:
         else:
             o = self.enc_zero_block(sk, count, rng or CryptoRng())
         o = o.reshape((count, self.params.rows, self.n1, *o.shape[3:]))
-        return Enc2Ciphertext(self.params, self._add_mr(o, msg.reshape(count)).reshape(
-            (*shape, self.params.rows, self.n1, *o.shape[3:])
-        ))
+        return Enc2Ciphertext(
+            self.params,
+            self._add_mr(o, msg.reshape(count)).reshape(
+                (*shape, self.params.rows, self.n1, *o.shape[3:])
+            ),
+        )
 
     def _add_mr(self, o: Elems, m: I64) -> Elems:
         """O + m·R in place on a (count, rows, N+1) block."""
@@ -322,10 +325,12 @@ class Context:
             raise CiphertextShapeError(
                 f"×_C needs matching message shapes, got Enc2 {m1.shape} and Enc {c2.shape}"
             )
-        d = self.digits(c2)
         packed = self._packed(m1)
         if packed is not None:
-            return Ciphertext(self.params, self.ring.combine_packed(d, packed))
+            balanced = self.params.digits == "balanced"
+            out = self.ring.mult_packed(c2.data, self.params.base, self.l, balanced, packed)
+            return Ciphertext(self.params, out)
+        d = self.digits(c2)
         mat = m1.float_view if isinstance(self.ring, LimbRing) else m1.data
         return Ciphertext(self.params, self.ring.combine(d, mat))
 
@@ -334,7 +339,7 @@ class Context:
         tag = (type(self.ring).__name__, self.ring.q)
         forms = m1._forms
         if tag not in forms:
-            forms[tag] = self.ring.pack_matrix(m1.data, self.params.digit_max)
+            forms[tag] = self.ring.pack_matrix(m1.data, self.params.digit_max, self.l)
         return forms[tag]
 
     # -- serialisation helpers -----------------------------------------------------------

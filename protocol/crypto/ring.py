@@ -40,11 +40,9 @@ LIMB_MASK: Final = (1 << LIMB_BITS) - 1
 _WORD_MASK: Final = (1 << 32) - 1
 #: float64 holds every integer of magnitude below 2^53 exactly
 _EXACT: Final = 1 << 53
-#: keystream bytes per CryptoRng call: small reads reuse malloc's arena instead of fresh pages,
-#: which reads the same stream about twice as fast as one large call
-_RNG_CHUNK: Final = 1 << 16
-#: candidates per block of the rejection sampler (a few hundred kB: stays in cache)
-_SAMPLE_BLOCK: Final = 1 << 15
+#: keystream bytes per CryptoRng call: reads up to ~256 kB reuse malloc's arena instead of
+#: fresh pages, which reads the same stream 2–3× faster than one large call
+_RNG_CHUNK: Final = 1 << 17
 #: float64 elements per block when converting operands of a matrix product (512 kB)
 _MATMUL_BLOCK: Final = 1 << 16
 #: an ErrorSampler draws ``count`` noise values from the stream (after the mask, as Enc does)
@@ -164,6 +162,7 @@ class Ring(ABC):
     def from_bytes(self, data: bytes, shape: tuple[int, ...]) -> Elems:
         """Parse little-endian entries of ``width`` bytes, refusing any entry >= q."""
 
+    @abstractmethod
     def check(self, x: Elems) -> None:
         """Raise if ``x`` is not an element array of this ring (dtype, trailing axis)."""
 
@@ -205,19 +204,21 @@ class Ring(ABC):
             b, a = c[..., 0], c[..., 1:]
         return self.add(b, self.dot_prepared(a, plan))
 
-    def phase_round(
-        self, c: Elems, plan: object, lscale: int, p: int
-    ) -> tuple[I64, I64]:
+    def phase_round(self, c: Elems, plan: object, lscale: int, p: int) -> tuple[I64, I64]:
         """``round_div(phase(c))``: Dec and the exact noise in one pass."""
         return self.round_div(self.phase(c, plan), lscale, p)
 
-    def pack_matrix(self, m: Elems, digit_max: int) -> object | None:
-        """A ×_C-ready form of an Enc2 matrix (..., R, C) for digits |d| <= digit_max, or None."""
+    def pack_matrix(self, m: Elems, digit_max: int, n_digits: int) -> object | None:
+        """A ×_C-ready form of an Enc2 matrix (..., R, C) for |digits| <= digit_max, or None."""
         return None
 
     def combine_packed(self, d: I64, packed: object) -> Elems:
-        """``combine`` against a matrix packed by :meth:`pack_matrix`."""
+        """``combine`` against a packed matrix, d as ``digits`` returns it: (..., C, l)."""
         raise NotImplementedError
+
+    def mult_packed(self, c: Elems, base: int, count: int, balanced: bool, packed: object) -> Elems:
+        """×_C: ``combine_packed(digits(c), packed)``, fused where the ring can."""
+        return self.combine_packed(self.digits(c, base, count, balanced), packed)
 
 
 class U64Ring(Ring):
@@ -392,14 +393,17 @@ class _LimbKey:
 
 @dataclass(frozen=True, eq=False)
 class _Packed:
-    """An Enc2 matrix (..., R, C, K) as 32-bit words in float64, shape (..., R, C·K32)."""
+    """An Enc2 matrix (..., R, C, K) as 32-bit words in float64, transposed."""
 
+    #: (..., C·K32, R), rows in entry-major order (entry j, digit i) like digits()
     words: F64
     data: I64
     rows: int
     cols: int
     #: digits pieces of ``piece_bits`` keep every partial sum of d·M below 2^53
     piece_bits: int
+    #: Σ_r words[..., :, r] as int64 (..., C·K32): the offset term of balanced digits
+    colsum: I64
 
 
 class LimbRing(Ring):
@@ -440,6 +444,7 @@ class LimbRing(Ring):
             [2.0 ** (LIMB_BITS * t) for t in range(tmax)], dtype=np.float64
         )
         self._wts = np.ascontiguousarray(self.limb_weights[:K])
+        self._low_wts = np.array([1 << (LIMB_BITS * t) for t in range(4)], dtype=np.uint64)
         self.q_float = float(q)
         self.q_low64 = np.uint64(q % (1 << 64))
         self.half_ceil = (q + 1) // 2
@@ -516,6 +521,21 @@ class LimbRing(Ring):
         res[tie] = True  # equal to q in every limb
         return res
 
+    def _below_q_u16(self, c: U16) -> npt.NDArray[np.bool_]:
+        """Candidates (M, K) of the sampler (top limb masked on the fly) that lie below q."""
+        K, tm = self.K, self._draw_top
+        if K % 2:
+            return ~self._ge_q(c, top_mask=tm)
+        # Compare the top two limbs as one 32-bit word: ties are then ~2^-20 rare.
+        top = c.view(np.uint32)[:, -1] & np.uint32((tm << LIMB_BITS) | LIMB_MASK)
+        qw = (self._qk_list[-1] << LIMB_BITS) | self._qk_list[-2]
+        ok = top < qw
+        tie = top == qw
+        if tie.any():
+            idx = np.flatnonzero(tie)
+            ok[idx] = ~self._ge_q(c[idx], top_mask=tm)
+        return ok
+
     def _reduce(self, z: I64, bits: int = 62) -> I64:
         """Canonical limbs of Σ z_t 2^(16t) mod q for int64 limbs (..., T), |z_t| < 2^bits."""
         lead, cols = z.shape[:-1], z.shape[-1]
@@ -561,15 +581,15 @@ class LimbRing(Ring):
             # Rounds of 2·(missing) + 16 candidates; every candidate of a round is drawn
             # (the stream must not depend on where acceptance happens to stop).
             m = 2 * (n - have) + 16
-            for s in range(0, m, _SAMPLE_BLOCK):
-                cnt = min(_SAMPLE_BLOCK, m - s)
-                c = _keystream(rng, cnt * K, 2).reshape(cnt, K)
-                ok = c[~self._ge_q(c, top_mask=tm)]
+            block = max(1, _RNG_CHUNK // (2 * K))
+            for s in range(0, m, block):
+                cnt = min(block, m - s)
+                c = np.frombuffer(rng.bytes(2 * K * cnt), dtype="<u2").reshape(cnt, K)
+                ok = np.compress(self._below_q_u16(c), c, axis=0)
+                ok[:, -1] &= np.uint16(tm)
                 got.append(ok)
                 have += ok.shape[0]
-        x = (got[0] if len(got) == 1 else np.concatenate(got))[:n]
-        x[:, -1] &= np.uint16(tm)
-        return x
+        return (got[0] if len(got) == 1 else np.concatenate(got))[:n]
 
     # -- Ring API -------------------------------------------------------------------------
     def zeros(self, shape: tuple[int, ...]) -> Elems:
@@ -694,19 +714,27 @@ class LimbRing(Ring):
         assert isinstance(plan, _LimbKey)
         K = self.K
         count = math.prod(shape)
-        a16 = self._uniform_u16(count * n, rng)  # same draws as uniform((*shape, n))
-        e = np.asarray(errors(count), dtype=np.int64).reshape(count)
         out = np.empty((count, n + 1, K), dtype=np.int64)
-        out[:, 1:, :] = a16.reshape(count, n, K)
-        flat = a16.reshape(count, n * K)
-        if plan.s32 is not None:
-            # Pairs of 16-bit limbs are the 32-bit words of the same entry: half the floats.
-            p32 = _rows_matmul(flat.view(np.uint32), plan.s32)
-            p = np.zeros((count, K), dtype=np.float64)
-            p[:, 0::2] = p32
-            bits = plan.bits32
+        use32 = plan.s32 is not None
+        if self.pow2:
+            p = self._stream_rows(count, n, plan, rng, out)
+            e = np.asarray(errors(count), dtype=np.int64).reshape(count)
         else:
-            p = _rows_matmul(flat, plan.s16)
+            a16 = self._uniform_u16(count * n, rng)  # same draws as uniform((*shape, n))
+            e = np.asarray(errors(count), dtype=np.int64).reshape(count)
+            out[:, 1:, :] = a16.reshape(count, n, K)
+            flat = a16.reshape(count, n * K)
+            p = (
+                _rows_matmul(flat.view(np.uint32), plan.s32)
+                if use32
+                else _rows_matmul(flat, plan.s16)
+            )
+        if use32:
+            # Output column w of the word product has weight 2^(32w): limb position 2w.
+            p16 = np.zeros((count, K), dtype=np.float64)
+            p16[:, 0::2] = p
+            p, bits = p16, plan.bits32
+        else:
             bits = plan.bits16
         # L·m + e from 16-bit pieces of m and e: exact floats below 2^35.
         me = np.stack([np.asarray(m, dtype=np.int64).reshape(count), e], axis=1)
@@ -720,15 +748,39 @@ class LimbRing(Ring):
         out[:, 0, :] = self._reduce(z.astype(np.int64), max(bits, 35) + 1)
         return out.reshape((*shape, n + 1, K))
 
+    def _stream_rows(self, count: int, n: int, plan: _LimbKey, rng: CryptoRng, out: I64) -> F64:
+        """Power-of-two q: draw A block by block into out[:, 1:, :] and multiply by the key.
+
+        Every K-limb vector is a candidate that is kept, so the keystream is read in order
+        exactly as ``uniform`` reads it; each block is converted once while still in cache.
+        """
+        K = self.K
+        row_bytes = 2 * n * K
+        block = max(1, _RNG_CHUNK // max(1, row_bytes))
+        mat = plan.s32 if plan.s32 is not None else plan.s16
+        p = np.empty((count, mat.shape[1]), dtype=np.float64)
+        fbuf = np.empty((block, mat.shape[0]), dtype=np.float64)
+        masked = int(self.top_mask) != LIMB_MASK
+        for s in range(0, count, block):
+            e = min(count, s + block)
+            u = np.frombuffer(rng.bytes(row_bytes * (e - s)), dtype="<u2").reshape(e - s, n, K)
+            if masked:
+                u = u.copy()
+                u[..., -1] &= np.uint16(self.top_mask)
+            out[s:e, 1:, :] = u
+            src = u.reshape(e - s, n * K)
+            f = fbuf[: e - s]
+            np.copyto(f, src.view(np.uint32) if plan.s32 is not None else src, casting="unsafe")
+            np.matmul(f, mat, out=p[s:e])
+        return p
+
     def phase(self, c: Elems, plan: object) -> Elems:
         assert isinstance(plan, _LimbKey)
         p, bits = self._key_product(c[..., 1:, :], plan)
         p[:, : self.K] += c[..., 0, :].reshape(-1, self.K)
-        return self._reduce(p.astype(np.int64), bits + 1).reshape(c.shape[:-2] + (self.K,))
+        return self._reduce(p.astype(np.int64), bits + 1).reshape((*c.shape[:-2], self.K))
 
-    def phase_round(
-        self, c: Elems, plan: object, lscale: int, p: int
-    ) -> tuple[I64, I64]:
+    def phase_round(self, c: Elems, plan: object, lscale: int, p: int) -> tuple[I64, I64]:
         assert isinstance(plan, _LimbKey)
         self._check_round(lscale, p)
         lead = c.shape[:-2]
@@ -753,52 +805,72 @@ class LimbRing(Ring):
         if base < 2 or count < 1 or base**count < q:
             return self._digits_legacy(x, base, count, balanced)
         lead = x.shape[:-1]
-        K = self.K
-        x2 = x.reshape(-1, K)
-        rows = x2.shape[0]
+        x2 = x.reshape(-1, self.K)
         # Balanced digits in [half − B, half) are the unsigned digits of x + H minus off,
-        # H = off·Σ B^i: the carries of the sequential rule become one exact addition.
+        # H = off·Σ B^i: the carries of the sequential rule become one exact addition. The
+        # top digit is the whole quotient floor((x + H)/B^(l−1)) — reduced mod B only when
+        # B^l = q, where the carry out of it is a multiple of q.
         off = base - (base + 1) // 2 if balanced else 0
-        if off:
-            h = off * (base**count - 1) // (base - 1)
-            bound = q - 1 + h
-            T = _n_limbs(bound)
-            v = np.zeros((rows, T), dtype=np.int64)
-            v[:, :K] = x2
-            v += np.array(_int_limbs(h, T), dtype=np.int64)
-            _carry(v)
-        else:
-            bound = q - 1
-            T = K
-            v = np.array(x2, dtype=np.int64, copy=True)
+        wrap = base**count == q
+        h = off * (base**count - 1) // (base - 1)
+        bound = q - 1 + h
         bits = base.bit_length() - 1
         if base == 1 << bits and LIMB_BITS % bits == 0:
-            d = self._digits_bits(v, bits, count)
+            u = self._add_const(x2, h, _n_limbs(bound))  # uint16 limbs of x + H
+            d = self._digits_bits(u, bits, count, keep_carry=not wrap)
         else:
+            if off:
+                v = self._add_const(x2, h, _n_limbs(bound)).astype(np.int64)
+            else:
+                v = np.array(x2, dtype=np.int64, copy=True)
             d = self._digits_longdiv(v, bound, base, count)
-        if off:
-            if base**count == q:
-                # The carry out of the top digit is a multiple of base^count = q ≡ 0: drop it.
+            if off and wrap:
                 d[:, -1] %= base
+        if off:
             d -= off
         return d.reshape((*lead, count))
 
+    def _add_const(self, x2: I64, const: int, limbs: int) -> U16:
+        """Limbs (M, limbs) of x + const for canonical rows x2 (M, K), via uint64 carries."""
+        words = -(-limbs // 4)
+        u = np.zeros((x2.shape[0], 4 * words), dtype=np.uint16)
+        u[:, : self.K] = x2
+        if const:
+            w = u.view(np.uint64)
+            carry: npt.NDArray[np.uint64] | None = None
+            for j in range(words):
+                cj = np.uint64((const >> (64 * j)) & ((1 << 64) - 1))
+                s = w[:, j] + cj
+                c = s < cj
+                if carry is not None:
+                    s += carry
+                    c |= s < carry
+                w[:, j] = s
+                carry = c.astype(np.uint64)
+        return u[:, :limbs]
+
     @staticmethod
-    def _digits_bits(v: I64, bits: int, count: int) -> I64:
-        """Digits 0..count−2 of v (M, T) in base 2^bits, and floor(v / B^(count−1)) last."""
-        rows, T = v.shape
+    def _digits_bits(u: U16, bits: int, count: int, keep_carry: bool) -> I64:
+        """Digits 0..count−1 of v (M, T uint16 limbs) in base 2^bits, the top one unreduced.
+
+        v < 2·B^count, so the quotient above digit count−1 is one bit: with ``keep_carry``
+        it is added to the top digit, otherwise (the wrap case) dropped.
+        """
+        rows, T = u.shape
         per = LIMB_BITS // bits
         if per == 1:
-            sl = v
+            sl = u
         else:
-            shifts = np.arange(0, LIMB_BITS, bits, dtype=np.int64)
-            sl = ((v[:, :, None] >> shifts) & ((1 << bits) - 1)).reshape(rows, T * per)
+            shifts = np.arange(0, LIMB_BITS, bits, dtype=np.uint16)
+            sl = ((u[:, :, None] >> shifts) & ((1 << bits) - 1)).reshape(rows, T * per)
         total = sl.shape[1]
-        d = np.zeros((rows, count), dtype=np.int64)
-        d[:, : min(count, total)] = sl[:, :count]
-        # The quotient above digit count−1 is < 2B (v < 2·B^count): at most one more slice.
-        if total > count:
-            d[:, -1] += sl[:, count] << bits
+        if total >= count:
+            d = sl[:, :count].astype(np.int64)
+        else:
+            d = np.zeros((rows, count), dtype=np.int64)
+            d[:, :total] = sl
+        if keep_carry and total > count:
+            d[:, -1] += sl[:, count].astype(np.int64) << bits
         return d
 
     @staticmethod
@@ -868,49 +940,87 @@ class LimbRing(Ring):
         z = prod[..., 0, :].reshape((*lead, c, k)).astype(np.int64)
         return self._reduce(z, bits)
 
-    def pack_matrix(self, m: Elems, digit_max: int) -> _Packed | None:
+    def pack_matrix(self, m: Elems, digit_max: int, n_digits: int) -> _Packed | None:
         rows, cols, K = m.shape[-3:]
         # Σ_r d_r·word < R·digit_max·2^32 must fit int64 once the digit pieces are recombined.
-        if rows * max(digit_max, 1) * _WORD_MASK >= 1 << 62:
+        if rows * max(digit_max, 1) * _WORD_MASK >= 1 << 62 or rows % n_digits:
             return None
         piece_bits = 0
         while rows * (1 << (piece_bits + 1)) * _WORD_MASK < _EXACT:
             piece_bits += 1
         if piece_bits < 4:
             return None
-        u = np.zeros((*m.shape[:-1], 2 * self.K32), dtype=np.uint16)
+        lead = m.shape[:-3]
+        K32 = self.K32
+        u = np.zeros((*m.shape[:-1], 2 * K32), dtype=np.uint16)
         u[..., :K] = m
-        words = u.view(np.uint32).astype(np.float64)  # (..., R, C, K32), exact
-        return _Packed(
-            words.reshape((*m.shape[:-3], rows, cols * self.K32)), m, rows, cols, piece_bits
-        )
+        # Rows in entry-major order (entry j, digit i) to match digits()' layout, stored
+        # transposed: the product is then a contiguous matrix times a thin one.
+        w = u.view(np.uint32).reshape((*lead, n_digits, rows // n_digits, cols * K32))
+        wt = np.ascontiguousarray(np.swapaxes(w, -1, -3), dtype=np.float64)
+        wt = wt.reshape((*lead, cols * K32, rows))
+        colsum = wt.sum(axis=-1).astype(np.int64)  # exact: R·2^32 < 2^53
+        return _Packed(wt, m, rows, cols, piece_bits, colsum)
+
+    def mult_packed(self, c: Elems, base: int, count: int, balanced: bool, packed: object) -> Elems:
+        assert isinstance(packed, _Packed)
+        rows, cols = packed.rows, packed.cols
+        # Base 2^16 with B^l = q: the digits are the uint16 limbs u of c + H, less off.
+        # Σ d·W = Σ u·W − off·Σ W, and u's two bytes are exact pieces (R·2^8·2^32 < 2^53).
+        if (
+            base != 1 << LIMB_BITS
+            or base**count != self.q
+            or rows * 255 * _WORD_MASK >= _EXACT
+            or c.shape[-2] * count != rows
+        ):
+            return super().mult_packed(c, base, count, balanced, packed)
+        lead = c.shape[:-2]
+        x2 = c.reshape(-1, self.K)
+        off = base - (base + 1) // 2 if balanced else 0
+        h = off * (base**count - 1) // (base - 1)
+        u = self._add_const(x2, h, count)
+        pieces = np.ascontiguousarray(u).view(np.uint8).reshape((*lead, rows, 2))
+        r = self._packed_product(pieces.astype(np.float64), packed)
+        w = r[..., 0, :]
+        w += r[..., 1, :] << 8
+        if off:
+            w -= off * packed.colsum
+        w = w.reshape(-1, cols, self.K32)
+        bits = (rows * LIMB_MASK * _WORD_MASK).bit_length() + 1
+        return self._from_words32(w, bits).reshape((*lead, cols, self.K))
 
     def combine_packed(self, d: I64, packed: object) -> Elems:
         assert isinstance(packed, _Packed)
         rows, cols, b = packed.rows, packed.cols, packed.piece_bits
-        dmax = max(int(d.max()), -int(d.min())) if d.size else 0
+        lead = d.shape[:-2]
+        flat = d.reshape((*lead, rows))
+        dmax = max(int(flat.max()), -int(flat.min())) if flat.size else 0
         if rows * dmax * _WORD_MASK >= 1 << 62:
-            return self.combine(d, packed.data)
+            digit_major = np.swapaxes(d, -1, -2).reshape((*lead, rows))
+            return self.combine(digit_major, packed.data)
         # Pieces of b bits (top one signed) keep each product's partial sums below 2^53.
         n_pieces = 1
         while dmax >> (b * n_pieces):
             n_pieces += 1
-        if n_pieces == 1:
-            res = d.astype(np.float64)[..., None, :] @ packed.words
-            w = res[..., 0, :].astype(np.int64)
-        else:
-            x = np.empty((*d.shape[:-1], n_pieces, d.shape[-1]), dtype=np.float64)
-            for i in range(n_pieces - 1):
-                x[..., i, :] = (d >> (b * i)) & ((1 << b) - 1)
-            x[..., -1, :] = d >> (b * (n_pieces - 1))
-            ri = (x @ packed.words).astype(np.int64)
-            w = ri[..., 0, :]
-            for i in range(1, n_pieces):
-                w += ri[..., i, :] << (b * i)
-        lead = w.shape[:-1]
+        x = np.empty((*lead, rows, n_pieces), dtype=np.float64)
+        for i in range(n_pieces - 1):
+            x[..., i] = (flat >> (b * i)) & ((1 << b) - 1)
+        x[..., -1] = flat >> (b * (n_pieces - 1))
+        ri = self._packed_product(x, packed)
+        w = ri[..., 0, :]
+        for i in range(1, n_pieces):
+            w += ri[..., i, :] << (b * i)
         w = w.reshape(-1, cols, self.K32)
         bits = (rows * dmax * _WORD_MASK).bit_length() + 1
         return self._from_words32(w, bits).reshape((*lead, cols, self.K))
+
+    @staticmethod
+    def _packed_product(x: F64, packed: _Packed) -> I64:
+        """(xᵀ·Wᵀ) as int64 (..., pieces, C·K32) for digit pieces x (..., R, pieces)."""
+        # Both operands as transposed views: BLAS streams W once, which is what bounds the
+        # product for large matrices (a thin right-hand side is slower by up to 2×).
+        prod = np.swapaxes(x, -1, -2) @ np.swapaxes(packed.words, -1, -2)
+        return prod.astype(np.int64)
 
     def _from_words32(self, w: I64, bits: int) -> I64:
         """Canonical limbs (M, C, K) of 32-bit-word vectors w (M, C, K32), |w| < 2^bits."""
@@ -943,25 +1053,26 @@ class LimbRing(Ring):
         x is any representative of the phase with |x| <= q (lower limbs in [0, 2^16), top
         signed): m is the same mod p and the noise the same for every representative.
         """
-        K = self.K
         approx = x.astype(np.float64) @ self._wts
         m = np.floor(approx / float(lscale) + 0.5).astype(np.int64)
         # The true residual x − m·L is small (m's float error is at most p·2^-50), so it is
-        # exact when computed mod 2^64.
-        low = x[:, 0].astype(np.uint64)
-        for t in range(1, min(4, K)):
-            low += x[:, t].astype(np.uint64) << np.uint64(LIMB_BITS * t)
+        # exact when computed mod 2^64 (uint64 products wrap; limbs >= 4 are multiples of 2^64).
+        k4 = min(4, self.K)
+        low = x[:, :k4].astype(np.uint64) @ self._low_wts[:k4]
         r = (low - m.astype(np.uint64) * np.uint64(lscale)).view(np.int64)
         delta = np.floor(r.astype(np.float64) / float(lscale) + 0.5).astype(np.int64)
         m += delta
         r -= delta * np.int64(lscale)
-        for _ in range(2):
-            up = 2 * r >= lscale
-            m += up
-            r -= up * np.int64(lscale)
-            down = 2 * r < -lscale
-            m -= down
-            r += down * np.int64(lscale)
+        twice = 2 * r
+        if ((twice >= lscale) | (twice < -lscale)).any():
+            # The float rounding of delta can be one off next to a half: settle it exactly.
+            for _ in range(2):
+                up = 2 * r >= lscale
+                m += up
+                r -= up * np.int64(lscale)
+                down = 2 * r < -lscale
+                m -= down
+                r += down * np.int64(lscale)
         h = p // 2
         m = (m + h) % p - h
         return m, r

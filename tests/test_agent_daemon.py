@@ -1,0 +1,304 @@
+"""The agent daemon: key file, key derivation, deadlines, the sim link and the process."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+zenoh = pytest.importorskip("zenoh")
+
+from agent_client.daemon import (  # noqa: E402
+    AgentConfig,
+    AgentDaemon,
+    SimLink,
+    agent_rng,
+    eval_keys_to_wire,
+    run_agent,
+)
+from agent_client.encrypted import EncryptedAgent, EncryptedController  # noqa: E402
+from agent_client.keyfile import (  # noqa: E402
+    KeyFileError,
+    KeyThenFreshRng,
+    load_or_create,
+    read_seed,
+)
+from heform.supervisor import free_port, port_accepting, wait_for  # noqa: E402
+from heform.zenoh_config import ZenohOptions, open_session  # noqa: E402
+from protocol import keys as K  # noqa: E402
+from protocol import sim_messages as S  # noqa: E402
+from protocol.codec import decode, encode  # noqa: E402
+from protocol.control.scenario import paper_scenario  # noqa: E402
+from protocol.crypto.params import get_preset  # noqa: E402
+from protocol.messages import Register, RegisterAck, key_set_id  # noqa: E402
+from sim.runner import make_world  # noqa: E402
+
+PY = [sys.executable, "-m", "heform"]
+READY_S = 30.0
+
+
+# -- key file ------------------------------------------------------------------------------------
+
+
+def test_key_file_is_created_0600_and_read_back(tmp_path: Path) -> None:
+    path = tmp_path / "agent0.key"
+    seed = load_or_create(path, agent_id=0, param_set="paper")
+    assert path.stat().st_mode & 0o777 == 0o600
+    assert load_or_create(path, agent_id=0, param_set="paper") == seed
+    assert len(seed) == 32
+
+
+@pytest.mark.parametrize("mode", [0o644, 0o640, 0o604, 0o660])
+def test_key_file_with_loose_permissions_is_refused(tmp_path: Path, mode: int) -> None:
+    path = tmp_path / "agent0.key"
+    load_or_create(path, agent_id=0, param_set="paper")
+    os.chmod(path, mode)
+    with pytest.raises(KeyFileError, match="permissions"):
+        read_seed(path, agent_id=0, param_set="paper")
+
+
+def test_key_file_for_another_agent_or_set_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "k"
+    load_or_create(path, agent_id=0, param_set="paper")
+    with pytest.raises(KeyFileError, match="belongs to agent 0"):
+        read_seed(path, agent_id=1, param_set="paper")
+    with pytest.raises(KeyFileError):
+        read_seed(path, agent_id=0, param_set="paper-N30")
+
+
+def test_same_key_file_same_key_set_but_fresh_encryption_randomness(tmp_path: Path) -> None:
+    seed = load_or_create(tmp_path / "k", agent_id=0, param_set="paper")
+    law = paper_scenario().agent_law(0)
+    ids, inputs = [], []
+    m = make_world(paper_scenario()).measure()[0]
+    for _ in range(2):
+        rng = KeyThenFreshRng(seed)
+        a = EncryptedAgent(law, get_preset("paper"), rng=rng)
+        rng.refresh()
+        ids.append(key_set_id(eval_keys_to_wire(a.eval_keys)))
+        inputs.append(a.prepare(m)[0][0].e.data.tobytes())
+    assert ids[0] == ids[1]  # a restarted agent keeps its registration valid
+    assert inputs[0] != inputs[1]  # but never reuses encryption randomness
+
+
+def test_seeded_agents_match_the_in_process_controller() -> None:
+    """--seed S gives agent i exactly the key heform simulate --seed S gives it."""
+    scenario = paper_scenario()
+    ctrl = EncryptedController(scenario, "paper", seed=5)
+    for i in range(3):
+        a = EncryptedAgent(scenario.agent_law(i), get_preset("paper"),
+                           rng=agent_rng(i, seed=5, key_seed=None))  # fmt: skip
+        ours = key_set_id(eval_keys_to_wire(a.eval_keys))
+        theirs = key_set_id(eval_keys_to_wire(ctrl.agents[i].eval_keys))
+        assert ours == theirs
+
+
+# -- with a router -----------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def router(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """A router process on a free port."""
+    port = free_port()
+    log = tmp_path_factory.mktemp("router") / "router.log"
+    with open(log, "wb") as fh:
+        proc = subprocess.Popen(
+            [*PY, "router", "--listen", f"tcp/127.0.0.1:{port}"], stdout=fh, stderr=fh
+        )
+    wait_for(lambda: port_accepting("127.0.0.1", port), READY_S, "router")
+    yield f"tcp/127.0.0.1:{port}"
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(15) == 0
+
+
+@pytest.fixture(scope="module")
+def session(router: str) -> Iterator[zenoh.Session]:
+    s = open_session(ZenohOptions(connect=(router,)))
+    yield s
+    s.close()
+
+
+class AckOnlyEdge:
+    """A fake edge that acknowledges registrations and never answers a step."""
+
+    def __init__(self, session: zenoh.Session, fleet: str) -> None:
+        self.session = session
+        self.fleet = fleet
+        self.steps = 0
+        self._subs = [
+            session.declare_subscriber(f"heform/{fleet}/agent/*/register", self._on_register),
+            session.declare_subscriber(f"heform/{fleet}/agent/*/step", self._on_step),
+        ]
+
+    def _on_register(self, sample: zenoh.Sample) -> None:
+        reg = decode(sample.payload.to_bytes(), Register)
+        ack = RegisterAck(agent_id=reg.agent_id, key_set_id=reg.key_set_id, edge_id="fake")
+        self.session.put(K.register_ack_key(self.fleet, reg.agent_id), encode(ack))
+
+    def _on_step(self, _sample: zenoh.Sample) -> None:
+        self.steps += 1
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+
+
+@pytest.mark.parametrize(("on_deadline", "expect_hold"), [("hold", True), ("stop", False)])
+def test_missed_deadline_holds_or_stops(
+    session: zenoh.Session, on_deadline: str, expect_hold: bool
+) -> None:
+    fleet = f"deadline-{on_deadline}"
+    fake = AckOnlyEdge(session, fleet)
+    cfg = AgentConfig(agent_id=0, fleet=fleet, deadline_ms=150, on_deadline=on_deadline, seed=1)
+    daemon = AgentDaemon(session, cfg)
+    try:
+        daemon.register(timeout_s=10)
+        daemon._last_u = np.array([0.25, -0.5])  # as if the previous step had commanded this
+        m = make_world(daemon.scenario).measure()[0]
+        t0 = time.perf_counter()
+        out = daemon.step(7, m, t0)
+        elapsed = time.perf_counter() - t0
+    finally:
+        daemon.close()
+        fake.close()
+    assert out.missed
+    # hold re-sends the last velocity as a normal command; stop stands still this step
+    assert out.status == ("ok" if expect_hold else "hold")
+    assert 0.14 <= elapsed < 2.0
+    expected = [0.25, -0.5] if expect_hold else [0.0, 0.0]
+    assert out.u.tolist() == expected
+    assert daemon.metrics.missed_deadlines == 1
+    assert daemon.metrics.steps == 0  # the shadow did not advance either
+    assert fake.steps >= 1
+
+
+def test_register_without_an_edge_times_out(session: zenoh.Session) -> None:
+    cfg = AgentConfig(agent_id=1, fleet="no-edge", register_timeout_s=1.0, seed=1)
+    daemon = AgentDaemon(session, cfg)
+    try:
+        from agent_client.daemon import RegistrationError
+
+        t0 = time.monotonic()
+        with pytest.raises(RegistrationError, match="no edge acknowledged"):
+            daemon.register()
+        assert time.monotonic() - t0 < 5.0
+    finally:
+        daemon.close()
+
+
+def test_sim_link_loop_answers_repeats_and_leaves_on_done(
+    session: zenoh.Session, router: str, tmp_path: Path
+) -> None:
+    """A hand-driven world: measurement 0 (twice), then the end of the run."""
+    fleet = "simlink"
+    edge_log = tmp_path / "edge.log"
+    with open(edge_log, "wb") as fh:
+        edge = subprocess.Popen(
+            [*PY, "edge", "--connect", router, "--fleet", fleet], stdout=fh, stderr=fh
+        )
+    commands: list[S.Command] = []
+    got = threading.Condition()
+
+    def on_command(sample: zenoh.Sample) -> None:
+        with got:
+            commands.append(S.decode_as(sample.payload.to_bytes(), S.Command))
+            got.notify_all()
+
+    def wait_commands(n: int) -> None:
+        with got:
+            assert got.wait_for(lambda: len(commands) >= n, 20.0), commands
+
+    sub = session.declare_subscriber(S.command_key(fleet, 0), on_command)
+    cfg = AgentConfig(agent_id=0, fleet=fleet, lockstep=True, seed=2,
+                      metrics_out=tmp_path / "m.json")  # fmt: skip
+    daemon = AgentDaemon(session, cfg)
+    link = SimLink(session, fleet, 0)
+    try:
+        wait_for(
+            lambda: _edge_up(session, fleet), READY_S, "edge", alive=lambda: edge.poll() is None
+        )
+        daemon.register(timeout_s=10)
+        loop = threading.Thread(target=run_agent, args=(daemon, link))
+        loop.start()
+        m0 = S.Measurement.from_agent_measurement(make_world(daemon.scenario).measure()[0], 0, 0.0)
+        session.put(S.measurement_key(fleet, 0), S.encode(m0))
+        wait_commands(1)
+        session.put(S.measurement_key(fleet, 0), S.encode(m0))  # the sim re-sends step 0
+        wait_commands(2)
+        assert commands[1] == commands[0] and commands[0].status == "ok"
+        assert daemon.metrics.steps == 1  # answered twice, stepped once
+        status = S.SimStatus(t=1, time_s=0.1, done=True, lockstep=True, n_robots=3)
+        session.put(S.status_key(fleet), S.encode(status))
+        loop.join(20.0)
+        assert not loop.is_alive()
+        wait_commands(3)
+        assert commands[-1].status == "stop"
+        daemon.write_metrics()
+        metrics = json.loads((tmp_path / "m.json").read_text())
+        assert metrics["steps"] == 1 and metrics["decrypt_errors"] == 0
+        assert set(metrics["mu_hat_final"]) == {"1-2"}
+    finally:
+        link.close()
+        daemon.close()
+        sub.undeclare()
+        edge.send_signal(signal.SIGTERM)
+        assert edge.wait(15) == 0
+
+
+def _edge_up(session: zenoh.Session, fleet: str) -> bool:
+    replies = session.liveliness().get(K.edge_alive_pattern(fleet), timeout=1.0)
+    return any(r.ok is not None for r in replies)
+
+
+def test_agent_process_exits_cleanly_on_sigterm_and_writes_metrics(
+    router: str, session: zenoh.Session, tmp_path: Path
+) -> None:
+    fleet = "proc"
+    acks = threading.Event()
+    fake = AckOnlyEdge(session, fleet)
+    sub = session.declare_subscriber(K.register_ack_key(fleet, 1), lambda _s: acks.set())
+    metrics = tmp_path / "agent.json"
+    key_file = tmp_path / "agent1.key"
+    argv = [
+        *PY, "agent", "--id", "1", "--connect", router, "--fleet", fleet, "--rerun", "off",
+        "--key-file", str(key_file), "--metrics-out", str(metrics),
+    ]  # fmt: skip
+    log = tmp_path / "agent.log"
+    with open(log, "wb") as fh:
+        proc = subprocess.Popen(argv, stdout=fh, stderr=fh)
+    try:
+        assert acks.wait(READY_S), log.read_text()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(15) == 0, log.read_text()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        sub.undeclare()
+        fake.close()
+    text = log.read_text()
+    assert "DEMONSTRATION PARAMETERS" in text  # the security note is logged at start
+    data = json.loads(metrics.read_text())
+    assert data["registrations"] == 1 and data["agent_id"] == 1
+    assert key_file.stat().st_mode & 0o777 == 0o600
+
+
+def test_agent_process_refuses_a_loose_key_file(router: str, tmp_path: Path) -> None:
+    key_file = tmp_path / "k"
+    load_or_create(key_file, agent_id=0, param_set="paper")
+    os.chmod(key_file, 0o644)
+    r = subprocess.run(
+        [*PY, "agent", "--id", "0", "--connect", router, "--rerun", "off",
+         "--key-file", str(key_file)],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert r.returncode == 2
+    assert "permissions" in r.stderr

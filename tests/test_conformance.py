@@ -1,0 +1,350 @@
+"""The conformance suite against the project's own edge: real router and edge processes.
+
+The router and the edge run as subprocesses on a random loopback port (scouting off); the
+edge counts as ready once its liveliness token appears. The suite runs in-process against an
+edge with thread workers and one with process workers, and once more as ``heform conformance
+--json`` in a subprocess. Every process is torn down, and its process group checked empty.
+
+Known deviations of the edge from docs/protocol.md are listed in :data:`KNOWN_EDGE_BUGS`; those
+cases are strict xfails, so the list must shrink as soon as the edge is fixed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Final
+
+import pytest
+import zenoh
+
+from heform.conformance import CASE_NAMES, CaseResult, SuiteConfig, run_suite
+from heform.supervisor import port_accepting
+from heform.zenoh_config import ZenohOptions, build_config
+from protocol import keys as K
+from protocol.codec import decode, encode
+from protocol.messages import EdgeOutput, Register, RegisterAck, StepRequest, StepResult
+from protocol.wire import CiphertextBlock
+
+# Every wait here is bounded by one of these (a hung child fails the test, never CI).
+READY_S: Final[float] = 30.0
+STOP_S: Final[float] = 15.0
+CASE_TIMEOUT_S: Final[float] = 10.0
+CLI_S: Final[float] = 60.0
+POLL_S: Final[float] = 0.05
+
+#: (worker pool, case) → what the edge does wrong; each is a strict xfail
+KNOWN_EDGE_BUGS: Final[dict[tuple[str, str], str]] = {
+    **{
+        (pool, "unknown_agent"): "edge answers UNKNOWN_KEY_SET, never UNKNOWN_AGENT (§2, §7)"
+        for pool in ("thread", "process")
+    },
+    ("thread", "wrong_param_set"): "thread workers drop seq from block-check errors",
+    ("thread", "out_of_range"): "thread workers drop seq from block-check errors",
+}
+
+
+@dataclass
+class Proc:
+    """A child process and its log file."""
+
+    name: str
+    popen: subprocess.Popen[bytes]
+    log: Path
+
+    def tail(self, n: int = 30) -> str:
+        """The last lines of its log (for failure messages)."""
+        try:
+            return "\n".join(self.log.read_text(errors="replace").splitlines()[-n:])
+        except OSError:
+            return ""
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _group_empty(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        return False
+    return False
+
+
+@contextlib.contextmanager
+def _child(name: str, argv: list[str], log_dir: Path) -> Iterator[Proc]:
+    """Run ``heform …`` in its own process group; SIGTERM, then SIGKILL, then check the group."""
+    log = log_dir / f"{name}.log"
+    with open(log, "wb") as out:
+        popen = subprocess.Popen(
+            [sys.executable, "-m", "heform", *argv],
+            stdin=subprocess.DEVNULL,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,  # own group: the edge's worker processes go with it
+        )
+    proc = Proc(name, popen, log)
+    try:
+        yield proc
+    finally:
+        if popen.poll() is None:
+            popen.send_signal(signal.SIGTERM)
+        try:
+            popen.wait(STOP_S)
+        except subprocess.TimeoutExpired:
+            popen.kill()
+            popen.wait(STOP_S)
+        deadline = time.monotonic() + STOP_S
+        while not _group_empty(popen.pid) and time.monotonic() < deadline:
+            time.sleep(POLL_S)  # bounded poll: worker processes exit after their parent
+        leftover = not _group_empty(popen.pid)
+        if leftover:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(popen.pid, signal.SIGKILL)
+        assert not leftover, f"{name} left processes behind in group {popen.pid}"
+
+
+def _wait(condition: object, what: str, proc: Proc) -> None:
+    """Poll ``condition()`` until true, failing if ``proc`` dies or READY_S passes."""
+    deadline = time.monotonic() + READY_S
+    while not condition():  # type: ignore[operator]
+        if proc.popen.poll() is not None:
+            pytest.fail(f"{what}: {proc.name} exited ({proc.popen.returncode}):\n{proc.tail()}")
+        if time.monotonic() >= deadline:
+            pytest.fail(f"{what}: not within {READY_S:g} s:\n{proc.tail()}")
+        time.sleep(POLL_S)
+
+
+@pytest.fixture(scope="module")
+def log_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Where the children's logs go."""
+    return tmp_path_factory.mktemp("conformance")
+
+
+@pytest.fixture(scope="module")
+def router(log_dir: Path) -> Iterator[str]:
+    """``heform router`` on a random loopback port; ready when the port accepts."""
+    port = _free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    with _child("router", ["router", "--listen", endpoint], log_dir) as proc:
+        _wait(lambda: port_accepting("127.0.0.1", port), "router port", proc)
+        yield endpoint
+
+
+@pytest.fixture(scope="module")
+def session(router: str) -> Iterator[zenoh.Session]:
+    """The test's own client session (scouting off, as build_config makes it)."""
+    with zenoh.open(build_config(ZenohOptions(connect=(router,)), mode="client")) as s:
+        yield s
+
+
+@dataclass(frozen=True)
+class Edge:
+    """A running edge: its fleet and worker pool."""
+
+    fleet: str
+    pool: str
+    proc: Proc
+
+
+@contextlib.contextmanager
+def _edge(router: str, session: zenoh.Session, pool: str, log_dir: Path) -> Iterator[Edge]:
+    """``heform edge`` for a fresh fleet; ready when its liveliness token appears."""
+    fleet = f"conf-{pool}-{uuid.uuid4().hex[:8]}"
+    edge_id = f"edge-{pool}"
+    argv = ["edge", "--connect", router, "--fleet", fleet, "--edge-id", edge_id,
+            "--pool", pool, "--workers", "2", "--status-period", "0.2"]  # fmt: skip
+    alive = threading.Event()
+
+    def on_token(sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            alive.set()
+
+    token_key = K.edge_alive_key(fleet, edge_id)
+    watch = session.liveliness().declare_subscriber(token_key, on_token, history=True)
+    try:
+        with _child(f"edge-{pool}", argv, log_dir) as proc:
+            _wait(alive.is_set, f"liveliness token {token_key}", proc)
+            yield Edge(fleet, pool, proc)
+    finally:
+        watch.undeclare()
+
+
+def _suite(session: zenoh.Session, edge: Edge, agent_base: int) -> dict[str, CaseResult]:
+    config = SuiteConfig(fleet=edge.fleet, timeout_s=CASE_TIMEOUT_S, agent_base=agent_base)
+    results = run_suite(session, config)
+    assert [r.case for r in results] == list(CASE_NAMES)
+    return {r.case: r for r in results}
+
+
+@pytest.fixture(scope="module")
+def thread_edge(router: str, session: zenoh.Session, log_dir: Path) -> Iterator[Edge]:
+    """The edge with its default thread workers."""
+    with _edge(router, session, "thread", log_dir) as edge:
+        yield edge
+
+
+@pytest.fixture(scope="module")
+def thread_results(session: zenoh.Session, thread_edge: Edge) -> dict[str, CaseResult]:
+    """The suite, in-process, against the thread-worker edge."""
+    return _suite(session, thread_edge, agent_base=1000)
+
+
+@pytest.fixture(scope="module")
+def process_results(
+    router: str, session: zenoh.Session, log_dir: Path
+) -> Iterator[dict[str, CaseResult]]:
+    """The suite, in-process, against an edge with worker processes (stopped afterwards)."""
+    with _edge(router, session, "process", log_dir) as edge:
+        yield _suite(session, edge, agent_base=1000)
+
+
+def _check(pool: str, result: CaseResult, request: pytest.FixtureRequest) -> None:
+    reason = KNOWN_EDGE_BUGS.get((pool, result.case))
+    if reason is not None:
+        request.applymarker(pytest.mark.xfail(strict=True, reason=reason))
+    assert result.passed, f"{result.case}: {result.detail}"
+
+
+@pytest.mark.parametrize("case", CASE_NAMES)
+def test_thread_edge_conforms(
+    case: str, thread_results: dict[str, CaseResult], request: pytest.FixtureRequest
+) -> None:
+    """Every case passes against the edge with thread workers."""
+    _check("thread", thread_results[case], request)
+
+
+@pytest.mark.parametrize("case", CASE_NAMES)
+def test_process_edge_conforms(
+    case: str, process_results: dict[str, CaseResult], request: pytest.FixtureRequest
+) -> None:
+    """Every case passes against the edge with worker processes."""
+    _check("process", process_results[case], request)
+
+
+def test_cli_json(router: str, thread_edge: Edge, thread_results: dict[str, CaseResult]) -> None:
+    """``heform conformance --json``: one record per case, same verdicts, exit 0 iff all pass."""
+    argv = [sys.executable, "-m", "heform", "conformance", "--connect", router,
+            "--fleet", thread_edge.fleet, "--json", "--agent-base", "3000",
+            "--timeout", str(CASE_TIMEOUT_S)]  # fmt: skip
+    done = subprocess.run(argv, capture_output=True, text=True, timeout=CLI_S, check=False)
+    records = json.loads(done.stdout)
+    assert [r["case"] for r in records] == list(CASE_NAMES), done.stderr[-2000:]
+    assert all(set(r) == {"case", "passed", "detail"} for r in records)
+    verdicts = {r["case"]: r["passed"] for r in records}
+    assert verdicts == {name: r.passed for name, r in thread_results.items()}, records
+    assert done.returncode == (0 if all(verdicts.values()) else 1), done.stderr[-2000:]
+
+
+def test_cli_no_edge(router: str) -> None:
+    """Against a fleet nobody serves every case fails fast and the exit code says so."""
+    argv = [sys.executable, "-m", "heform", "conformance", "--connect", router,
+            "--fleet", f"nobody-{uuid.uuid4().hex[:8]}", "--timeout", "1"]  # fmt: skip
+    done = subprocess.run(argv, capture_output=True, text=True, timeout=CLI_S, check=False)
+    assert done.returncode == 1, done.stderr
+    assert "edge_alive" in done.stdout and f"0/{len(CASE_NAMES)} cases passed" in done.stdout
+
+
+class LyingEdge:
+    """An in-process edge that acks honestly but answers every step with well-formed ciphertexts
+    of the wrong integers (Enc(ē) where Enc(c̄1·z̄·z̃̄·ē) belongs): only decryption tells."""
+
+    def __init__(self, session: zenoh.Session, fleet: str) -> None:
+        self.session = session
+        self.fleet = fleet
+        self._work: queue.Queue[tuple[str, bytes] | None] = queue.Queue()
+        self._thread = threading.Thread(target=self._serve, daemon=True)
+        self._thread.start()
+        # Zenoh runs a subscriber's callbacks serially: hand over, publish from the thread.
+        self._subs = [
+            session.declare_subscriber(
+                K.register_pattern(fleet),
+                lambda s: self._work.put(("register", s.payload.to_bytes())),
+            ),
+            session.declare_subscriber(
+                K.step_pattern(fleet), lambda s: self._work.put(("step", s.payload.to_bytes()))
+            ),
+        ]
+        self._token = session.liveliness().declare_token(K.edge_alive_key(fleet, "liar"))
+
+    def _put(self, key: str, data: bytes) -> None:
+        self.session.put(key, data, congestion_control=zenoh.CongestionControl.BLOCK)
+
+    def _serve(self) -> None:
+        while (item := self._work.get()) is not None:
+            kind, payload = item
+            if kind == "register":
+                reg = decode(payload, Register)
+                ack = RegisterAck(agent_id=reg.agent_id, key_set_id=reg.key_set_id, edge_id="liar")
+                self._put(K.register_ack_key(self.fleet, reg.agent_id), encode(ack))
+                continue
+            req = decode(payload, StepRequest)
+
+            def pair(b: CiphertextBlock) -> CiphertextBlock:
+                return b.model_copy(update={"shape": (2,), "data": b.data * 2})
+
+            edges = tuple(
+                EdgeOutput(
+                    edge=e.edge,
+                    gradient=pair(e.e),
+                    compensation=None if e.estimator is None else pair(e.estimator.mu),
+                    xi_next=None if e.estimator is None else e.estimator.xi,
+                )
+                for e in req.edges
+            )
+            res = StepResult(agent_id=req.agent_id, seq=req.seq, edge_id="liar", eval_ms=0.0,
+                             edges=edges)  # fmt: skip
+            self._put(K.result_key(self.fleet, req.agent_id), encode(res))
+
+    def close(self) -> None:
+        """Undeclare everything and stop the thread."""
+        for sub in self._subs:
+            sub.undeclare()
+        self._token.undeclare()
+        self._work.put(None)
+        self._thread.join(STOP_S)
+
+
+def test_suite_catches_wrong_results(session: zenoh.Session) -> None:
+    """Against an edge whose results are well-formed but wrong, the step cases fail."""
+    fleet = f"liar-{uuid.uuid4().hex[:8]}"
+    liar = LyingEdge(session, fleet)
+    try:
+        steps = ["step_evolve", "step_refresh", "concurrent_agents"]
+        config = SuiteConfig(fleet=fleet, timeout_s=CASE_TIMEOUT_S)
+        results = {r.case: r for r in run_suite(session, config, cases=steps)}
+    finally:
+        liar.close()
+    assert results["edge_alive"].passed, results["edge_alive"].detail
+    for name in steps:
+        assert not results[name].passed, name
+        assert "differ from the exact integer products" in results[name].detail, results[name]
+
+
+def test_doc_lists_every_case() -> None:
+    """docs/protocol.md §10 has a row for every case, and no row for a case that is gone."""
+    import re
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "protocol.md").read_text("utf-8")
+    section = text.split("## 10. Conformance suite", 1)[1]
+    rows = re.findall(r"^\| (`[a-z_]+`(?:, `[a-z_]+`)*) \|", section, re.M)
+    documented = [name for row in rows for name in re.findall(r"`([a-z_]+)`", row)]
+    assert documented == list(CASE_NAMES)

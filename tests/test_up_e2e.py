@@ -1,0 +1,117 @@
+"""``heform up`` end to end: real processes on loopback, a random port, nothing left behind."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("zenoh")
+
+from heform.supervisor import free_port, port_accepting
+
+PY = [sys.executable, "-m", "heform"]
+PID_RE = re.compile(r"started (\S+) \(pid (\d+)\)")
+
+
+def up(*args: str, timeout: float) -> tuple[subprocess.CompletedProcess[str], int]:
+    """Run ``heform up`` on a free port; (completed process, port)."""
+    port = free_port()
+    r = subprocess.run(
+        [*PY, "up", "--listen", f"tcp/127.0.0.1:{port}", *args],
+        capture_output=True, text=True, timeout=timeout,
+    )  # fmt: skip
+    return r, port
+
+
+def assert_gone(stderr: str, port: int) -> None:
+    """No child of the run is alive and nothing listens on its port."""
+    pids = [int(p) for _, p in PID_RE.findall(stderr)]
+    assert pids, stderr
+    for pid in pids:
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+    assert not port_accepting("127.0.0.1", port)
+
+
+def test_lockstep_run_converges_like_the_in_process_simulation(tmp_path: Path) -> None:
+    rrd = tmp_path / "run.rrd"
+    r, port = up(
+        "--agents", "3", "--lockstep", "--duration", "30", "--rerun", f"save:{rrd}", "--json",
+        timeout=170,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr[-4000:]
+    out = json.loads(r.stdout)
+    assert out["steps"] == 300
+    mu = out["mu_hat_final"]
+    assert abs(mu["1-2"] - 0.1) < 1e-3 and abs(mu["3-1"] - 0.1) < 1e-3
+    assert abs(mu["2-3"]) < 1e-3
+    assert all(abs(e) < 1e-3 for e in out["distance_errors"].values())
+    assert out["distance_error_final_max"] < 1e-3
+    assert out["mu_hat_max_abs_diff_vs_plain"] <= 2e-3
+    assert out["decrypt_errors"] == 0
+    assert out["missed_deadlines"] == 0
+    assert out["latency_p50_ms"] > 0 and out["latency_p99_ms"] >= out["latency_p50_ms"]
+    for key in ("centroid_speed_final", "noise_bits_used_max"):
+        assert isinstance(out[key], float)
+    assert set(out["exit_codes"].values()) == {0}
+    assert len(out["exit_codes"]) == 6  # router, edge, 3 agents, sim
+    assert rrd.is_file() and rrd.stat().st_size > 0
+    assert_gone(r.stderr, port)
+
+
+def test_agent_count_must_match_the_graph() -> None:
+    r, port = up("--agents", "4", timeout=60)
+    assert r.returncode == 2
+    assert "--agents 4" in r.stderr and "3 agents" in r.stderr
+    assert not port_accepting("127.0.0.1", port)
+
+
+def test_ctrl_c_stops_every_process(tmp_path: Path) -> None:
+    port = free_port()
+    proc = subprocess.Popen(
+        [*PY, "up", "--listen", f"tcp/127.0.0.1:{port}", "--duration", "600", "--rerun", "off",
+         "--world", "kinematic"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    lines: list[str] = []
+    running = threading.Event()
+
+    def read() -> None:
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            lines.append(line)
+            if "running" in line:
+                running.set()
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    try:
+        assert running.wait(120), "".join(lines)
+        proc.send_signal(signal.SIGINT)
+        rc = proc.wait(60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    reader.join(10)
+    assert rc == 130, "".join(lines)
+    assert_gone("".join(lines), port)
+
+
+@pytest.mark.slow
+def test_real_time_paper_triangle_misses_no_deadline() -> None:
+    """Ts = 0.1 s on the wall clock for 60 s with the paper preset: every step in time."""
+    r, port = up("--duration", "60", "--rerun", "off", "--json", timeout=300)
+    assert r.returncode == 0, r.stderr[-4000:]
+    out = json.loads(r.stdout)
+    assert out["missed_deadlines"] == 0, out["agents"]
+    assert out["steps"] >= 590
+    assert out["decrypt_errors"] == 0
+    assert_gone(r.stderr, port)
