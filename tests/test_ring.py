@@ -117,6 +117,10 @@ def test_mul_small_and_from_signed(data: st.DataObject) -> None:
     assert ints(ring, prod) == [(u * v) % q for u, v in zip(a, s, strict=True)]
     scalar = ring.mul_small(ring.from_ints(a), s[0])
     assert ints(ring, scalar) == [(u * s[0]) % q for u in a]
+    b = data.draw(elements(q, len(a), len(a)))
+    fused = ring.muladd_small(ring.from_ints(b), ring.from_ints(a), np.array(s, dtype=np.int64))
+    canonical(ring, fused)
+    assert ints(ring, fused) == [(w + u * v) % q for w, u, v in zip(b, a, s, strict=True)]
     signed = ring.from_signed(np.array(s, dtype=np.int64))
     canonical(ring, signed)
     assert ints(ring, signed) == [v % q for v in s]

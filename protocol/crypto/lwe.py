@@ -119,6 +119,7 @@ class Context:
         self._r_rows = rows
         self._r_cols = rows % self.n1
         self._r_digit = rows // self.n1
+        self._gadget_r = self._gadget[self._r_digit]  # B^i for every row of R
 
     @classmethod
     def for_preset(cls, name: str, **kw: bool) -> Context:
@@ -302,10 +303,9 @@ class Context:
 
     def _add_mr(self, o: Elems, m: I64) -> Elems:
         """O + m·R in place on a (count, rows, N+1) block."""
-        mg = self.gadget_rows(m)  # (count, l)
-        rows, cols, digit = self._r_rows, self._r_cols, self._r_digit
-        cur = o[:, rows, cols]
-        o[:, rows, cols] = self.ring.add(cur, mg[:, digit])
+        rows, cols = self._r_rows, self._r_cols
+        m_col = np.asarray(m, dtype=np.int64)[:, None]  # (count, 1) against (rows,) gadget
+        o[:, rows, cols] = self.ring.muladd_small(o[:, rows, cols], self._gadget_r, m_col)
         return o
 
     def digits(self, c: Ciphertext) -> I64:

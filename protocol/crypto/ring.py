@@ -167,6 +167,10 @@ class Ring(ABC):
         """Raise if ``x`` is not an element array of this ring (dtype, trailing axis)."""
 
     # -- fused hot paths (defaults compose the element-wise API) ---------------------------
+    def muladd_small(self, x: Elems, g: Elems, s: I64 | int) -> Elems:
+        """(x + g·s) mod q for signed 64-bit s (broadcast): ``add(x, mul_small(g, s))``."""
+        return self.add(x, self.mul_small(g, s))
+
     def prepare_key(self, key: Elems | I64, small: bool) -> object:
         """A reusable plan for products with one secret key (cache it per key)."""
         return (key, small)
@@ -267,6 +271,9 @@ class U64Ring(Ring):
     def dot(self, a: Elems, key: Elems | I64, small_key: bool) -> Elems:
         k = np.asarray(key).astype(np.uint64) if small_key else key
         return np.matmul(a, k) & self.mask
+
+    def muladd_small(self, x: Elems, g: Elems, s: I64 | int) -> Elems:
+        return (x + g * np.asarray(s, dtype=np.int64).astype(np.uint64)) & self.mask
 
     def prepare_key(self, key: Elems | I64, small: bool) -> object:
         # Signed small keys wrap to their residues mod 2^64, which is all matmul needs.
@@ -627,19 +634,29 @@ class LimbRing(Ring):
         return self._canon_small(np.subtract(a, b, dtype=np.int64))
 
     def mul_small(self, x: Elems, s: I64 | int) -> Elems:
+        return self._reduce(self._mul_limbs(x, s, None), 2 * LIMB_BITS + 3)
+
+    def muladd_small(self, x: Elems, g: Elems, s: I64 | int) -> Elems:
+        return self._reduce(self._mul_limbs(g, s, x), 2 * LIMB_BITS + 3)
+
+    def _mul_limbs(self, g: Elems, s: I64 | int, x: Elems | None) -> I64:
+        """Unreduced limbs of g·s (+ x), each below 5·2^32 in magnitude."""
         s = np.asarray(s, dtype=np.int64)
-        shape = np.broadcast_shapes(x.shape[:-1], s.shape)
+        shape = np.broadcast_shapes(g.shape[:-1], s.shape)
+        if x is not None:
+            shape = np.broadcast_shapes(shape, x.shape[:-1])
         smax = max(int(s.max()), -int(s.min())) if s.size else 0
         pieces = _n_limbs(smax)  # signed top piece: |s >> 16(P−1)| <= 2^16
         K = self.K
         out = np.zeros((*shape, K + pieces - 1), dtype=np.int64)
-        xb = np.broadcast_to(x, (*shape, K))
+        if x is not None:
+            out[..., :K] = x
         for j in range(pieces):
             sj = s >> (LIMB_BITS * j)
             if j < pieces - 1:
                 sj = sj & LIMB_MASK
-            out[..., j : j + K] += xb * sj[..., None]
-        return self._reduce(out, 2 * LIMB_BITS + 3)
+            out[..., j : j + K] += g * sj[..., None]
+        return out
 
     # -- keys and products ------------------------------------------------------------------
     def prepare_key(self, key: Elems | I64, small: bool) -> _LimbKey:
