@@ -199,11 +199,11 @@ def test_mean_ci_and_band_gap() -> None:
     assert lo <= mid <= hi
     assert stats.mean_ci([math.inf]) is None
     t = np.linspace(0.0, 1.0, 201)
-    a = stats.Band(np.stack([np.exp(-5 * t)] * 3))
-    b = stats.Band(np.stack([np.exp(-5 * np.maximum(t - 0.02, 0.0))] * 3))
+    a = stats.Band(np.stack([0.1 * (1 - np.tanh(20 * (t - 0.5)))] * 3))
+    b = stats.Band(np.stack([0.1 * (1 - np.tanh(20 * (t - 0.52)))] * 3))
     assert stats.band_gap(a, b) > 0.005
     assert stats.band_gap(a, b, slack=5) < 1e-9
-    dead = np.stack([np.exp(-5 * t)] * 3)
+    dead = np.stack([0.1 * (1 - np.tanh(20 * (t - 0.5)))] * 3)
     dead[0, 100:] = np.nan
     assert math.isinf(stats.band_gap(a, stats.Band(dead)))
 

@@ -109,6 +109,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="longest single reference/eclib call in seconds (60; quick 5)",
     )
     parser.add_argument("--no-eclib", action="store_true", help="do not time eclib")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        metavar="T",
+        help="BLAS threads (default 1: one core, like the reference; 0: the library's default)",
+    )
 
 
 def preset_name(family: str, n: int) -> str:
@@ -229,7 +236,8 @@ def _slow_time(
         return _Slow(note=f"{op}: cut at the {deadline:.0f} s deadline"), None
     pred.record(op, n, first)
     times = [first]
-    while len(times) < samples and sum(times) + first < REF_BUDGET:
+    budget = min(REF_BUDGET, deadline)
+    while len(times) < samples and sum(times) + first < budget:
         times.append(_timed(setup() if setup else fn)[0])
     return _Slow(statistics.median(times), len(times)), out
 
@@ -382,6 +390,8 @@ def _bench_family_n(
         slow["mult"], p_ref = _slow_time(
             "mult", n, lambda: ref.mult(m_ref, c2_ref), ref_pred, deadline, samples
         )
+        # Python ints keep no per-ciphertext state: a first ×_C costs what any ×_C costs.
+        slow["mult_cold"] = slow["mult"]
         if p_ref is not None:
             # the reference's product of its Enc2 and the fast path's Enc decrypts here too
             cross = int(ctx.dec(sk, ctx.ciphertext_from_ints([p_ref]))[0]) == M1 * M2
@@ -400,7 +410,7 @@ def _bench_family_n(
             samples,
             setup=lambda: _ref_add_setup(ps, m_ref, M1),
         )
-        del m_ref
+        m_ref = None
     gc.collect()
 
     # -- eclib ----------------------------------------------------------------------------
@@ -411,7 +421,7 @@ def _bench_family_n(
     rows = []
     for op in OPS:
         s = seconds.get(op)
-        r = slow.get(op, _Slow(note="" if op in slow else "reference: no input"))
+        r = slow.get(op, _Slow(note="reference: not run (its input was skipped)"))
         e = ec.get(op)
         note = "; ".join(
             [*notes[op], *([r.note] if r.note else []), *([e.note] if e and e.note else [])]
@@ -514,6 +524,7 @@ def _bench_eclib(
         )
         if out["enc2"].seconds is None:
             out["mult"].note = "eclib mult on a random GSW-shaped matrix"
+        out["mult_cold"] = out["mult"]  # eclib caches nothing either
     for s in out.values():
         if s.note and not s.note.startswith("eclib"):
             s.note = f"eclib {s.note}"
@@ -565,8 +576,24 @@ def _environment() -> dict[str, str]:
     }
 
 
+def _set_blas_threads(threads: int) -> str:
+    """Fix the BLAS thread count before numpy loads it; a note when that is too late."""
+    import os
+
+    if threads <= 0:
+        return ""
+    if "numpy" in sys.modules:
+        return "numpy was already loaded: BLAS threads left as they are"
+    # One thread per call: multithreaded BLAS on small products mostly spins, and on a busy
+    # machine (or beside other workers) it is many times slower than one core.
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = str(threads)
+    return ""
+
+
 def run(args: argparse.Namespace) -> int:
     """Measure every (family, N, op) row; print a table, or JSON with --json."""
+    late = _set_blas_threads(args.threads)
     ns = tuple(args.n) if args.n else (QUICK_N if args.quick else FULL_N)
     samples = args.samples or (3 if args.quick else 7)
     deadline = args.deadline or (5.0 if args.quick else 60.0)
@@ -575,6 +602,8 @@ def run(args: argparse.Namespace) -> int:
     progress = _Progress(len(families) * len(ns) * len(OPS))
     if eclib is None and not args.no_eclib:
         progress.say("eclib is not installed: its column stays empty")
+    if late:
+        progress.say(late)
     rows: list[Row] = []
     for family in families:
         ref_pred, ec_pred = _Predictor(REF_GROWTH), _Predictor(ECLIB_GROWTH)

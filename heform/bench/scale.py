@@ -34,12 +34,14 @@ from typing import Any, Final
 NAME: Final[str] = "scale"
 HELP: Final[str] = "Step round-trip latency over Zenoh for 3/10/30 agents (N=10) and 3 (N=120)."
 
-# (agents, preset, target kind, target value)
-DEFAULT_CASES: Final[tuple[tuple[int, str], ...]] = (
-    (3, "paper"),
-    (10, "paper"),
-    (30, "paper"),
-    (3, "paper-N120"),
+# (agents, preset, edge pool): each target with the edge configuration that serves it best on
+# a 2-core host — threads for a few agents and for large N (no copies of the 26 MB requests),
+# worker processes for many agents (evaluation holds the GIL for many small numpy calls).
+DEFAULT_CASES: Final[tuple[tuple[int, str, str | None], ...]] = (
+    (3, "paper", "thread"),
+    (10, "paper", "thread"),
+    (30, "paper", "process"),
+    (3, "paper-N120", "thread"),
 )
 TARGET_P99_MS: Final[dict[tuple[int, str], float]] = {(3, "paper"): 10.0, (3, "paper-N120"): 50.0}
 TARGET_NO_MISS: Final[frozenset[tuple[int, str]]] = frozenset({(30, "paper")})
@@ -55,8 +57,9 @@ READY_S: Final[float] = 60.0
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the scale bench flags."""
     parser.add_argument(
-        "--case", action="append", default=None, metavar="AGENTSxPRESET",
-        help="a case such as 3xpaper or 3xpaper-N120 (repeatable; default: the four targets)",
+        "--case", action="append", default=None, metavar="AGENTSxPRESET[:POOL]",
+        help="a case such as 3xpaper, 3xpaper-N120 or 30xpaper:process (repeatable; default:"
+        " the four targets, 30 agents with worker processes, the others with threads)",
     )  # fmt: skip
     parser.add_argument(
         "--duration", type=float, default=DEFAULT_DURATION_S, metavar="S",
@@ -67,7 +70,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"steps per second per agent (default {DEFAULT_RATE_HZ:g}, i.e. Ts = 0.1 s)",
     )  # fmt: skip
     parser.add_argument("--workers", type=int, default=2, metavar="W", help="edge workers")
-    parser.add_argument("--pool", choices=("thread", "process"), default="thread")
+    parser.add_argument(
+        "--pool", choices=("thread", "process"), default=None,
+        help="edge pool for cases that do not name one (default thread)",
+    )  # fmt: skip
     parser.add_argument("--seed", type=int, default=0, metavar="S", help="phase/key seed")
     parser.add_argument(
         "--live", type=float, default=0.0, metavar="S",
@@ -77,12 +83,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
-def parse_case(text: str) -> tuple[int, str]:
-    """``3xpaper`` → (3, "paper")."""
-    count, sep, preset = text.partition("x")
+def parse_case(text: str) -> tuple[int, str, str | None]:
+    """``3xpaper`` → (3, "paper", None); ``30xpaper:process`` → (30, "paper", "process")."""
+    spec, _, pool = text.partition(":")
+    count, sep, preset = spec.partition("x")
     if not sep or not count.isdigit() or int(count) < 1 or not preset:
-        raise ValueError(f"case {text!r} must look like 3xpaper or 3xpaper-N120")
-    return int(count), preset
+        raise ValueError(f"case {text!r} must look like 3xpaper, 3xpaper-N120 or 30xpaper:process")
+    if pool not in ("", "thread", "process"):
+        raise ValueError(f"case {text!r}: pool must be thread or process")
+    return int(count), preset, pool or None
 
 
 # -- simulated agents ----------------------------------------------------------------------------
@@ -127,6 +136,8 @@ class SimAgent:
     key_set_id: str = ""
     seq: int = 0
     sent: dict[int, float] = field(default_factory=dict)
+    timed: set[int] = field(default_factory=set)  # seqs sent inside the timed window
+    late: set[int] = field(default_factory=set)  # seqs already counted as missed
     outstanding: int | None = None
     latencies_ms: list[float] = field(default_factory=list)
     eval_ms: list[float] = field(default_factory=list)
@@ -140,6 +151,7 @@ class SimAgent:
     timing: bool = False
     deadline_s: float = 0.1
     lock: threading.Lock = field(default_factory=threading.Lock)
+    _template: tuple[bytearray, int] | None = None
 
     def setup(self, seed: int) -> None:
         """Key, evaluation keys, one encrypted step, registration with the edge."""
@@ -195,15 +207,38 @@ class SimAgent:
 
     def payload(self) -> tuple[int, bytes]:
         """The prepared step with the next seq, encoded."""
-        from protocol.codec import encode
+        self.seq += 1
+        if self._template is None:
+            self._template = self._make_template()
+        buf, offset = self._template
+        buf[offset : offset + 8] = self.seq.to_bytes(8, "big")
+        return self.seq, bytes(buf)
+
+    def _make_template(self) -> tuple[bytearray, int]:
+        """The canonical encoding once, and where its seq sits.
+
+        The load generator should load the edge, not itself: a seq >= 2^32 is always a msgpack
+        uint64 (0xcf + 8 bytes) at a fixed offset, so each request is a copy with 8 bytes
+        patched instead of a fresh encode of ~175 KB. Checked by decoding it once.
+        """
+        from protocol.codec import decode, encode
         from protocol.messages import StepRequest
 
-        self.seq += 1
-        req = StepRequest(
-            agent_id=self.agent_id, key_set_id=self.key_set_id, seq=self.seq,
-            edges=self.wire_inputs,
-        )  # fmt: skip
-        return self.seq, encode(req)
+        def request(seq: int) -> StepRequest:
+            return StepRequest(
+                agent_id=self.agent_id, key_set_id=self.key_set_id, seq=seq,
+                edges=self.wire_inputs,
+            )  # fmt: skip
+
+        data = encode(request(self.seq))
+        marker = b"\xa3seq\xcf" + self.seq.to_bytes(8, "big")
+        offset = data.index(marker) + len(marker) - 8
+        buf = bytearray(data)
+        probe = self.seq + 12345
+        buf[offset : offset + 8] = probe.to_bytes(8, "big")
+        if decode(bytes(buf), StepRequest, check_entries=False) != request(probe):
+            raise RuntimeError("seq patching does not reproduce the canonical encoding")
+        return buf, offset
 
     def tick(self) -> None:
         """One period: send the next request unless the previous is still unanswered."""
@@ -212,7 +247,9 @@ class SimAgent:
             if self.timing:
                 self.ticks += 1
                 if busy:
+                    # This period gets no fresh command; the late result is not counted again.
                     self.missed += 1
+                    self.late.add(self.outstanding)  # type: ignore[arg-type]
         if busy:
             return
         seq, data = self.payload()
@@ -221,6 +258,7 @@ class SimAgent:
             self.sent[seq] = time.perf_counter()
             if self.timing:
                 self.requests += 1
+                self.timed.add(seq)
         self._pub.put(data)
 
     def _on_result(self, sample: Any) -> None:
@@ -241,11 +279,12 @@ class SimAgent:
             if self.outstanding == res.seq:
                 self.outstanding = None
             rtt_ms = 1000.0 * (now - sent)
-            if self.timing:
+            if res.seq in self.timed:
+                self.timed.discard(res.seq)
                 self.results += 1
                 self.latencies_ms.append(rtt_ms)
                 self.eval_ms.append(res.eval_ms)
-                if rtt_ms > 1000.0 * self.deadline_s:
+                if rtt_ms > 1000.0 * self.deadline_s and res.seq not in self.late:
                     self.missed += 1
             check = not self.decrypt_checked
             self.decrypt_checked = True
@@ -389,11 +428,12 @@ def run(args: argparse.Namespace) -> int:
                 ready=lambda: port_accepting("127.0.0.1", port),
             )
         )
-        for n_agents, preset in cases:
+        for n_agents, preset, case_pool in cases:
+            pool = case_pool or args.pool or "thread"
             # A fresh edge per case: its metrics and caches start empty.
             edge_argv = [
                 *py, "edge", "--connect", endpoint, "--fleet", fleet,
-                "--workers", str(args.workers), "--pool", args.pool,
+                "--workers", str(args.workers), "--pool", pool,
                 "--cache-size", str(max(64, 2 * n_agents)), "--log-level", "WARNING",
             ]  # fmt: skip
             edge = sup.start(
@@ -403,8 +443,10 @@ def run(args: argparse.Namespace) -> int:
                     ready=_edge_alive_probe(endpoint, fleet),
                 )
             )
-            sup.say(f"case {n_agents} agents x {preset}: setting up")
+            sup.say(f"case {n_agents} agents x {preset} (edge: {pool} pool): setting up")
             res = run_case(endpoint, fleet, n_agents, preset, args)
+            res["edge_pool"] = pool
+            res["edge_workers"] = args.workers
             sup.say(
                 f"case {n_agents} x {preset}: p50 {_fmt(res['latency_ms_p50'])} ms,"
                 f" p99 {_fmt(res['latency_ms_p99'])} ms, missed {res['missed_deadlines']}"
@@ -431,7 +473,7 @@ def run(args: argparse.Namespace) -> int:
             "python": platform.python_version(),
             "machine": platform.machine(),
         },
-        "edge": {"workers": args.workers, "pool": args.pool},
+        "edge": {"workers": args.workers},
         "load": "one process, one zenoh client session per simulated agent; K/3 copies of the"
         " paper's triangle; one encrypted step per agent re-sent with a fresh seq at the rate,"
         " random phase; router and edge are separate processes on loopback",
@@ -441,12 +483,13 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(report, sort_keys=True))
     else:
         print(
-            f"{'agents':>6} {'preset':>11} {'p50 ms':>8} {'p99 ms':>8} {'eval p50':>9}"
-            f" {'missed':>7} {'target':>22} met"
+            f"{'agents':>6} {'preset':>11} {'pool':>8} {'p50 ms':>8} {'p99 ms':>8}"
+            f" {'eval p50':>9} {'missed':>7} {'target':>22} met"
         )
         for r in results:
             print(
-                f"{r['agents']:>6} {r['preset']:>11} {_fmt(r.get('latency_ms_p50')):>8}"
+                f"{r['agents']:>6} {r['preset']:>11} {r.get('edge_pool', '-'):>8}"
+                f" {_fmt(r.get('latency_ms_p50')):>8}"
                 f" {_fmt(r.get('latency_ms_p99')):>8} {_fmt(r.get('edge_eval_ms_p50')):>9}"
                 f" {r.get('missed_deadlines', '-'):>7} {r.get('target', '-'):>22}"
                 f" {r.get('met', '-')}{' (live)' if r.get('case') == 'live' else ''}"

@@ -160,8 +160,10 @@ def run(args: argparse.Namespace) -> int:
     for r in rows:
         ref = "—" if r.reference_ms_median is None else f"{r.reference_ms_median:.1f}"
         ratio = "—" if r.ratio is None else f"{r.ratio:.0f}×"
-        target = "" if r.target_ms is None else (
-            f"{'met' if r.total_ms_median <= r.target_ms else 'MISSED'} ≤{r.target_ms:.0f}"
+        target = (
+            ""
+            if r.target_ms is None
+            else (f"{'met' if r.total_ms_median <= r.target_ms else 'MISSED'} ≤{r.target_ms:.0f}")
         )
         print(
             f"{r.preset:<14}{r.variant:<8}{r.agent_ms_median:>10.2f}{r.edge_ms_median:>10.2f}"

@@ -82,6 +82,8 @@ FIXED_TIME: Final[float] = 5.0
 # Bands are compared with one sampling period of slack in time (Ts / output grid step) and the
 # 5 mm settling tolerance in error: a sampled loop's timing is only defined to within Ts.
 TS_SAMPLES: Final[int] = 20
+# Sampled steps are preceded by one untimed (but checked) step: one-off first-use costs.
+WARMUP_STEPS: Final[int] = 1
 # Band CSV resolution (the plot uses the full 5 ms grid).
 CSV_DT: Final[float] = 0.02
 # Constant delays of the plaintext sweep that locates the loop's delay-stability limit.
@@ -226,7 +228,8 @@ def _sample_fast(scenario: Scenario, preset: str, ms: list[list[AgentMeasurement
         scenario.agent_law(0), get_preset(preset), rng=CryptoRng.from_seed(_seed("sample", preset))
     )
     stepper = EncryptedStepper(agent)
-    return [stepper.step(m[0])[1] for m in ms]
+    stepper.step(ms[0][0])  # warm-up: evaluation keys get their float64 views on first use
+    return [stepper.step(m[0])[1] for m in ms[1:]]
 
 
 @dataclass
@@ -339,7 +342,7 @@ def _measure_points(cfg: KeylengthConfig, bar: Progress) -> list[Point]:
     points = [Point(s, n) for s in cfg.series for n in s.ns]
     by = {(p.series.key, p.n): p for p in points}
     k_max = max([cfg.samples, *cfg.ext_samples.values()])
-    ms = _sample_measurements(scenario, max(k_max, 1))
+    ms = _sample_measurements(scenario, k_max + WARMUP_STEPS)
     law = scenario.agent_law(0)
     from heform.reproduce.reference_step import side_by_side
     from protocol.crypto.params import get_preset
@@ -350,7 +353,8 @@ def _measure_points(cfg: KeylengthConfig, bar: Progress) -> list[Point]:
             continue
         k = cfg.samples if p.n < p.series.fast_from else cfg.ext_samples.get(p.n, 0)
         if k > 0:
-            sbs = side_by_side(law, get_preset(p.preset), [m[0] for m in ms[:k]], seed=cfg.seed)
+            agent1 = [m[0] for m in ms[: k + WARMUP_STEPS]]
+            sbs = side_by_side(law, get_preset(p.preset), agent1, cfg.seed, WARMUP_STEPS)
             p.taus, p.agree = sbs.reference_seconds, (sbs.agree, sbs.checked)
             p.tau_source = f"{k} sampled whole pure-Python steps"
             proj = by.get(("project-paper", p.n))
@@ -374,7 +378,7 @@ def _measure_points(cfg: KeylengthConfig, bar: Progress) -> list[Point]:
             p.tau_source = f"every step of {cfg.live_runs} live run(s) ({len(p.taus)} steps)"
         else:
             if not p.taus:
-                p.taus = _sample_fast(scenario, p.preset, ms[: cfg.samples])
+                p.taus = _sample_fast(scenario, p.preset, ms[: cfg.samples + WARMUP_STEPS])
                 p.tau_source = f"{cfg.samples} sampled real steps"
             bar.advance(1, f"sampled {p.preset}")
     return points
@@ -424,6 +428,12 @@ def _metrics(t: F64, rec: RunRecord, fixed_time: float) -> dict[str, float]:
     }
 
 
+def _motionless(e: F64) -> bool:
+    """The traced error never changed: no command took effect within the horizon."""
+    finite = e[np.isfinite(e)]
+    return finite.size == e.size and float(np.ptp(finite)) < 1e-12
+
+
 def _ci(values: Sequence[float], seed: int) -> dict[str, float | None]:
     """{mean, lo, hi} of the finite values (None when there are none)."""
     r = mean_ci(values, seed)
@@ -462,6 +472,8 @@ def _summarize(p: Point, t: F64, cfg: KeylengthConfig) -> dict[str, Any]:
         "diverged_runs_at_fixed_time": sum(
             1 for m in ms if not math.isfinite(m["abs_error_at_fixed_time"])
         ),
+        # τ longer than the horizon: no result ever arrived, the agents never moved.
+        "runs_without_a_command": sum(1 for r in p.runs if _motionless(r.error)),
     }
     if p.agree is not None:
         out["integers_agree_with_fast_path"] = f"{p.agree[0]}/{p.agree[1]}"
@@ -698,6 +710,10 @@ def _band_panel(
         lab = f"N={p.n} ({family}), τ≈{_fmt_s(s['tau_median_s'])}"
         if div > 0:
             lab += f", {round(div * len(p.runs))}/{len(p.runs)} diverged"
+        if s["runs_without_a_command"] == len(p.runs):
+            lab += ": no command within the horizon"
+        if "extrapolated" in p.tau_source:
+            lab = lab.replace("τ≈", "τ≈(extrapolated) ")
         ax.plot(t[full], b.mean[full], color=c, lw=1.4, label=lab)
         ax.fill_between(t[full], b.lo[full], b.hi[full], color=c, alpha=0.25, lw=0)
         if not full.all():
@@ -776,7 +792,13 @@ def _plot(
                     textcoords="offset points",
                     color=colour,
                 )
-        os_ = [r["peak_overshoot_m"] for r in rows]
+        # Points whose agents never received a command have no transient to overshoot.
+        os_ = [
+            r["peak_overshoot_m"]
+            if r["runs_without_a_command"] < r["runs"]
+            else {"mean": None, "lo": None, "hi": None}
+            for r in rows
+        ]
         om = np.array([x["mean"] for x in os_], dtype=float)
         olo = np.array([x["lo"] for x in os_], dtype=float)
         ohi = np.array([x["hi"] for x in os_], dtype=float)
@@ -806,7 +828,10 @@ def _plot(
     ax_st.legend(fontsize=7)
     ax_os.set_xlabel("key length N")
     ax_os.set_ylabel("peak overshoot [m] (mean, 95 % CI)")
-    ax_os.set_title("(e) peak overshoot vs N (runs stopped at |e| > 1 m)", fontsize=9)
+    ax_os.set_title(
+        "(e) peak overshoot vs N (runs stopped at |e| > 1 m; none where no command arrived)",
+        fontsize=9,
+    )
     ax_os.legend(fontsize=7)
     sx = np.array([r["tau_s"] for r in sweep])
     sy = np.array(

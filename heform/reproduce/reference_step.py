@@ -198,8 +198,12 @@ def side_by_side(
     params: ParamSet,
     measurements: list[AgentMeasurement],
     seed: int = 0,
+    warmup: int = 1,
 ) -> SideBySide:
     """Step the fast path and the reference on the same measurements; compare every integer.
+
+    The first ``warmup`` steps are compared but not timed: the fast path converts its evaluation
+    keys to float64 views on first use, a one-off cost that is not a step's cost.
 
     The fast path's integers are the exact products it expects (``StepPrivate``), and its own
     decryptions are checked against them (``decrypt_errors``); the reference's decryptions must
@@ -215,13 +219,15 @@ def side_by_side(
     agree = 0
     fast_times: list[float] = []
     ref_times: list[float] = []
-    for m in measurements:
+    for i, m in enumerate(measurements):
         t0 = time.perf_counter()
         inputs, private = fast.prepare(m)
         u_fast = fast.finish(evaluate_step(fast.ctx, fast.eval_keys, inputs), private)
-        fast_times.append(time.perf_counter() - t0)
+        fast_seconds = time.perf_counter() - t0
         r = ref.step(m)
-        ref_times.append(r.seconds)
+        if i >= warmup:
+            fast_times.append(fast_seconds)
+            ref_times.append(r.seconds)
         same = fast.decrypt_errors == 0 and bool(np.array_equal(u_fast, r.u))
         for pe in private.edges:
             same = same and r.gradient[pe.edge] == pe.expect_grad

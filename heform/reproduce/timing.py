@@ -411,7 +411,7 @@ def _plot(
         ax.set_xlabel("key length N")
         ax.set_ylabel("seconds per call (median, 2.5–97.5 %)")
         ax.set_title(f"{op}" + (" (×_C)" if op == "Mult" else ""), fontsize=10)
-        ax.legend(fontsize=7, loc="lower right")
+        ax.legend(fontsize=7, loc="best")
     fig.suptitle(
         f"Run time of one operation on one integer against N (up to {cfg.samples} "
         "samples per point)",

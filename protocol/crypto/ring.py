@@ -45,7 +45,7 @@ _EXACT: Final = 1 << 53
 _RNG_CHUNK: Final = 1 << 17
 #: float64 elements per block when converting operands of a matrix product (512 kB)
 _MATMUL_BLOCK: Final = 1 << 16
-#: an ErrorSampler draws ``count`` noise values from the stream (after the mask, as Enc does)
+#: draws ``count`` noise values; enc_rows calls it after drawing A (Enc's keystream order)
 ErrorSampler = Callable[[int], I64]
 
 
@@ -60,7 +60,7 @@ def _n_limbs(value: int) -> int:
 
 
 def _keystream(rng: CryptoRng, count: int, itemsize: int) -> npt.NDArray:
-    """``count`` little-endian words of ``itemsize`` bytes: the bytes of one ``rng.bytes`` call."""
+    """``count`` little-endian words of ``itemsize`` bytes, exactly as one large read gives."""
     dtype = np.dtype(f"<u{itemsize}")
     if count * itemsize <= _RNG_CHUNK:
         return np.frombuffer(rng.bytes(count * itemsize), dtype=dtype).copy()
@@ -430,16 +430,14 @@ class LimbRing(Ring):
         self._qk = np.ascontiguousarray(self.q_limbs[:K])
         self._qk_list = [int(v) for v in self._qk]
         self._full = q == 1 << (LIMB_BITS * K)  # every K-limb vector lies below q
+        # 32-bit words per element (×_C products run on words: half the floats of limbs)
+        self.K32 = -(-K // 2)
         self.top_mask = np.int64(LIMB_MASK)
+        self._top32 = np.int64(_WORD_MASK)
         if self.pow2:
             k = q.bit_length() - 1
-            rem_bits = k - LIMB_BITS * (K - 1)
-            self.top_mask = np.int64((1 << rem_bits) - 1)
-            self.K32 = -(-K // 2)
+            self.top_mask = np.int64((1 << (k - LIMB_BITS * (K - 1))) - 1)
             self._top32 = np.int64((1 << (k - 32 * (self.K32 - 1))) - 1)
-        else:
-            self.K32 = -(-K // 2)
-            self._top32 = np.int64(_WORD_MASK)
         # Uniform sampling draws the top limb to the bit length of q − 1, then rejects >= q.
         top_bits = (q - 1).bit_length() - LIMB_BITS * (K - 1)
         self._draw_top = (1 << max(top_bits, 0)) - 1
