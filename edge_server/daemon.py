@@ -197,7 +197,11 @@ class InlineWorker:
 
     def step(self, reg: Registration, req: StepRequest, payload: bytes) -> bytes:
         """Encoded StepResult for a checked request."""
-        return encode(compute_result(req, reg.keys, reg.param_set, self.edge_id))
+        try:
+            return encode(compute_result(req, reg.keys, reg.param_set, self.edge_id))
+        except ProtocolError as exc:
+            # Block checks (wrong set, bad shape, entry >= q) know no seq: the reply needs it.
+            raise ProtocolError(exc.code, exc.message, seq=req.seq, agent_id=req.agent_id) from None
 
     def close(self) -> None:
         """Nothing to release."""
@@ -376,6 +380,10 @@ class EdgeDaemon:
         self._started = time.monotonic()
         self._in_flight = 0
         self._in_flight_lock = threading.Lock()
+        # Agent ids that ever registered here (at most 65536 ints): an id never seen gets
+        # UNKNOWN_AGENT, a known id whose key set is gone (evicted, replaced) UNKNOWN_KEY_SET.
+        self._known_agents: set[int] = set()
+        self._known_lock = threading.Lock()
 
     # -- lifecycle -----------------------------------------------------------------------
     def start(self) -> None:
@@ -526,6 +534,8 @@ class EdgeDaemon:
         )
         key = (reg.agent_id, reg.key_set_id)
         new = self.cache.put(key, record)
+        with self._known_lock:
+            self._known_agents.add(reg.agent_id)
         dropped = self.cache.discard_agent(reg.agent_id, keep=key)
         with self.metrics.lock:
             self.metrics.registrations += 1
@@ -557,6 +567,13 @@ class EdgeDaemon:
         key = (req.agent_id, req.key_set_id)
         reg = self.cache.get(key)
         if reg is None:
+            if req.agent_id not in self._known_agents:
+                raise ProtocolError(
+                    ErrorCode.UNKNOWN_AGENT,
+                    f"agent {req.agent_id} has never registered with this edge: register",
+                    seq=req.seq,
+                    agent_id=req.agent_id,
+                )
             raise ProtocolError(
                 ErrorCode.UNKNOWN_KEY_SET,
                 f"key set {req.key_set_id[:12]}… is not cached here: register again",

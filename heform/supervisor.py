@@ -120,15 +120,31 @@ def wait_for(
 # -- children ---------------------------------------------------------------------------------
 
 
-def _child_setup() -> None:
-    """In the child before exec: own process group, and SIGTERM when the parent dies."""
-    os.setpgrp()
-    if sys.platform.startswith("linux"):
-        try:
-            libc = ctypes.CDLL("libc.so.6", use_errno=True)
-            libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-        except OSError:
-            pass  # best effort: the explicit stop path still applies
+def _load_prctl() -> Callable[..., int] | None:
+    """libc's prctl, loaded in the parent: a forked child must not dlopen (threads hold locks)."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        return ctypes.CDLL("libc.so.6", use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+
+
+_PRCTL: Final = _load_prctl()
+
+
+def _death_signal(parent: int) -> Callable[[], None] | None:
+    """A preexec_fn: SIGTERM this child when ``parent`` dies (Linux PR_SET_PDEATHSIG)."""
+    if _PRCTL is None:
+        return None
+    prctl = _PRCTL
+
+    def setup() -> None:
+        prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM))
+        if os.getppid() != parent:  # the parent died before prctl took effect
+            os._exit(1)
+
+    return setup
 
 
 @dataclass
@@ -207,7 +223,8 @@ class Supervisor:
             proc = subprocess.Popen(
                 list(spec.argv),
                 env=env,
-                preexec_fn=_child_setup,
+                process_group=0,  # own group: a terminal's Ctrl-C reaches only us
+                preexec_fn=_death_signal(os.getpid()),
                 stdin=subprocess.DEVNULL,
                 stdout=out,
                 stderr=subprocess.STDOUT,

@@ -87,39 +87,52 @@ def test_tls_acl_router_starts_and_enforces_the_acl(
                  alive=lambda: router.poll() is None)  # fmt: skip
         monkeypatch.chdir(tls_dir)  # the example's certificate paths are relative to its directory
         edge, agent0, agent1 = connect("edge"), connect("agent0"), connect("agent1")
-        got: dict[str, list[bytes]] = {"edge": [], "agent1": [], "spy": []}
-        lock = threading.Lock()
+        got: dict[str, list[bytes]] = {"edge": [], "agent1": [], "agent0": [], "spy": []}
+        cond = threading.Condition()
 
         def keep(tag: str) -> Callable[[zenoh.Sample], None]:
             def cb(sample: zenoh.Sample) -> None:
-                with lock:
+                with cond:
                     got[tag].append(sample.payload.to_bytes())
+                    cond.notify_all()
 
             return cb
+
+        def seen(tag: str, payload: bytes) -> Callable[[], bool]:
+            return lambda: payload in got[tag]
 
         subs = [
             edge.declare_subscriber("heform/default/agent/*/step", keep("edge")),
             agent1.declare_subscriber("heform/default/agent/1/result", keep("agent1")),
+            agent0.declare_subscriber("heform/default/agent/0/result", keep("agent0")),
             # agent 0 tries to read agent 1's results: the router must not forward them
             agent0.declare_subscriber("heform/default/agent/1/result", keep("spy")),
         ]
         own = agent0.declare_publisher("heform/default/agent/0/step")
         forged = agent0.declare_publisher("heform/default/agent/1/step")
-        result = edge.declare_publisher("heform/default/agent/1/result")
+        to_agent1 = edge.declare_publisher("heform/default/agent/1/result")
+        to_agent0 = edge.declare_publisher("heform/default/agent/0/result")
+        # Subscriptions propagate asynchronously: re-send the allowed messages until they arrive.
         deadline = time.monotonic() + 10
-        while time.monotonic() < deadline:
-            own.put(b"agent0-own")
-            forged.put(b"agent0-forged")
-            result.put(b"for-agent1")
-            time.sleep(0.05)  # subscriptions propagate asynchronously; re-send until seen
-            with lock:
-                if got["edge"] and got["agent1"]:
-                    break
-        time.sleep(0.2)
-        with lock:
-            assert b"agent0-own" in got["edge"]
+        with cond:
+            while not (got["edge"] and got["agent1"] and got["agent0"]):
+                assert time.monotonic() < deadline, got
+                own.put(b"warm-up")
+                to_agent1.put(b"warm-up")
+                to_agent0.put(b"warm-up")
+                cond.wait(0.05)
+        # Now the forbidden messages, each followed by an allowed fence on the same path: a
+        # forwarded forbidden message would arrive before its fence (per-path FIFO).
+        forged.put(b"agent0-forged")
+        own.put(b"fence-edge")
+        to_agent1.put(b"for-agent1")
+        to_agent0.put(b"fence-agent0")
+        with cond:
+            assert cond.wait_for(seen("edge", b"fence-edge"), 10), got
+            assert cond.wait_for(seen("agent0", b"fence-agent0"), 10), got
+            assert cond.wait_for(seen("agent1", b"for-agent1"), 10), got
             assert b"agent0-forged" not in got["edge"]  # no impersonation
-            assert got["agent1"] and not got["spy"]  # results only to their agent
+            assert not got["spy"]  # results only reach their own agent
         for s in subs:
             s.undeclare()
         bad = tls_dir / "bad.json5"

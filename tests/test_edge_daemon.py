@@ -203,6 +203,19 @@ def test_unknown_key_set_is_refused(agent: HandAgent) -> None:
     assert reply.code == ErrorCode.UNKNOWN_KEY_SET and reply.seq == 5
 
 
+def test_never_registered_agent_is_unknown(
+    session: zenoh.Session, edge: subprocess.Popen[bytes]
+) -> None:
+    stranger = HandAgent(session, agent_id=2, seed=11)
+    try:
+        payload, _, _ = stranger.step_payload(seq=1)
+        reply = stranger.request(payload, 1)
+    finally:
+        stranger.close()
+    assert isinstance(reply, ErrorMessage)
+    assert reply.code == ErrorCode.UNKNOWN_AGENT and reply.seq == 1
+
+
 def test_duplicate_and_stale_seq(agent: HandAgent) -> None:
     payload, _, _ = agent.step_payload(seq=100)
     assert isinstance(agent.request(payload, 100), StepResult)

@@ -312,7 +312,9 @@ def test_enc_rows_is_the_equation_and_reads_the_stream_in_order(data: st.DataObj
     key = rng_k.ternary(n) if small else ring.uniform((n,), rng_k)
     key_ints = [int(v) for v in key] if small else ints(ring, key)
     m = data.draw(st.lists(st.integers(-(p // 2), p - p // 2 - 1), min_size=count, max_size=count))
-    errs = data.draw(st.lists(st.integers(-1000, 1000), min_size=count, max_size=count))
+    big = max(0, lscale // 2 - 1)  # the largest error a parameter set may inject
+    err = st.one_of(st.integers(-1000, 1000), st.integers(-big, big), st.sampled_from([-big, big]))
+    errs = data.draw(st.lists(err, min_size=count, max_size=count))
     rng = CryptoRng.from_seed(seed + 1)
     out = ring.enc_rows(
         (count,),

@@ -119,7 +119,7 @@ class Context:
         self._r_rows = rows
         self._r_cols = rows % self.n1
         self._r_digit = rows // self.n1
-        self._gadget_r = self._gadget[self._r_digit]  # B^i for every row of R
+        self._gadget_b = np.expand_dims(self._gadget, 1)  # (l, 1[, K]): B^i over columns j
 
     @classmethod
     def for_preset(cls, name: str, **kw: bool) -> Context:
@@ -303,9 +303,17 @@ class Context:
 
     def _add_mr(self, o: Elems, m: I64) -> Elems:
         """O + m·R in place on a (count, rows, N+1) block."""
-        rows, cols = self._r_rows, self._r_cols
-        m_col = np.asarray(m, dtype=np.int64)[:, None]  # (count, 1) against (rows,) gadget
-        o[:, rows, cols] = self.ring.muladd_small(o[:, rows, cols], self._gadget_r, m_col)
+        # R's non-zero entries (row i·(N+1) + j, column j) as a strided view (count, l, N+1):
+        # no gather or scatter, and B^i broadcasts over j.
+        st = o.strides
+        nz = np.lib.stride_tricks.as_strided(
+            o,
+            (o.shape[0], self.l, self.n1, *o.shape[3:]),
+            (st[0], self.n1 * st[1], st[1] + st[2], *st[3:]),
+            writeable=True,
+        )
+        m_col = np.asarray(m, dtype=np.int64)[:, None, None]
+        nz[...] = self.ring.muladd_small(nz, self._gadget_b, m_col)
         return o
 
     def digits(self, c: Ciphertext) -> I64:

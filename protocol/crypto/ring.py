@@ -409,8 +409,6 @@ class _Packed:
     cols: int
     #: digits pieces of ``piece_bits`` keep every partial sum of d·M below 2^53
     piece_bits: int
-    #: Σ_r words[..., :, r] as int64 (..., C·K32): the offset term of balanced digits
-    colsum: I64
 
 
 class LimbRing(Ring):
@@ -453,6 +451,8 @@ class LimbRing(Ring):
         self.q_float = float(q)
         self.q_low64 = np.uint64(q % (1 << 64))
         self.half_ceil = (q + 1) // 2
+        # H = 2^15·Σ 2^(16i): balanced base-2^16 digits are the limbs of x + H less 2^15
+        self._half_digits = sum(1 << (LIMB_BITS * i + LIMB_BITS - 1) for i in range(K))
         self._fold_cache: dict[tuple[int, int], F64] = {}
         self._lme_cache: dict[int, F64] = {}
 
@@ -704,15 +704,13 @@ class LimbRing(Ring):
         return self._reduce(p.astype(np.int64), bits).reshape((*a.shape[:-2], self.K))
 
     def _lme_matrix(self, lscale: int) -> F64:
-        """(8, T0): [16-bit pieces of m | pieces of e] times it is L·m + e as limbs."""
+        """(4, T0): the 16-bit pieces of m times it are L·m as limbs (Toeplitz of L's limbs)."""
         mat = self._lme_cache.get(lscale)
         if mat is None:
             ll = _int_limbs(lscale, _n_limbs(lscale))
-            cols = 4 + len(ll) - 1
-            mat = np.zeros((8, cols), dtype=np.float64)
+            mat = np.zeros((4, 4 + len(ll) - 1), dtype=np.float64)
             for s in range(4):
                 mat[s, s : s + len(ll)] = ll
-                mat[4 + s, s] = 1.0
             self._lme_cache[lscale] = mat
         return mat
 
@@ -744,23 +742,28 @@ class LimbRing(Ring):
                 if use32
                 else _rows_matmul(flat, plan.s16)
             )
+        # z = e + L·m − A·sk as exact float limbs; L·m from 16-bit pieces of m (< 2^35).
+        m = np.asarray(m, dtype=np.int64).reshape(count)
+        lm = self._lme_matrix(lscale) if m.any() else None
+        cols = max(K if use32 else p.shape[1], lm.shape[1] if lm is not None else 1)
         if use32:
             # Output column w of the word product has weight 2^(32w): limb position 2w.
-            p16 = np.zeros((count, K), dtype=np.float64)
-            p16[:, 0::2] = p
-            p, bits = p16, plan.bits32
+            z = np.zeros((count, cols), dtype=np.float64)
+            np.negative(p, out=z[:, 0 : 2 * p.shape[1] : 2])
+            bits = plan.bits32
         else:
+            z = np.zeros((count, cols), dtype=np.float64)
+            np.negative(p, out=z[:, : p.shape[1]])
             bits = plan.bits16
-        # L·m + e from 16-bit pieces of m and e: exact floats below 2^35.
-        me = np.stack([np.asarray(m, dtype=np.int64).reshape(count), e], axis=1)
-        pieces = me[..., None] >> np.array([0, 16, 32, 48], dtype=np.int64)
-        pieces[..., :3] &= LIMB_MASK
-        lme = pieces.reshape(count, 8).astype(np.float64) @ self._lme_matrix(lscale)
-        cols = max(p.shape[1], lme.shape[1])
-        z = np.zeros((count, cols), dtype=np.float64)
-        z[:, : p.shape[1]] -= p
-        z[:, : lme.shape[1]] += lme
-        out[:, 0, :] = self._reduce(z.astype(np.int64), max(bits, 35) + 1)
+        if lm is not None:
+            pieces = m[:, None] >> np.array([0, 16, 32, 48], dtype=np.int64)
+            pieces[:, :3] &= LIMB_MASK
+            z[:, : lm.shape[1]] += pieces.astype(np.float64) @ lm
+            bits = max(bits, 35)
+        zi = z.astype(np.int64)
+        zi[:, 0] += e  # in int64: |e| < L/2 < 2^59 could exceed float's exact range
+        emax = max(int(e.max()), -int(e.min())) if count else 0
+        out[:, 0, :] = self._reduce(zi, max(bits, emax.bit_length()) + 1)
         return out.reshape((*shape, n + 1, K))
 
     def _stream_rows(self, count: int, n: int, plan: _LimbKey, rng: CryptoRng, out: I64) -> F64:
@@ -973,36 +976,34 @@ class LimbRing(Ring):
         # transposed: the product is then a contiguous matrix times a thin one.
         w = u.view(np.uint32).reshape((*lead, n_digits, rows // n_digits, cols * K32))
         wt = np.ascontiguousarray(np.swapaxes(w, -1, -3), dtype=np.float64)
-        wt = wt.reshape((*lead, cols * K32, rows))
-        colsum = wt.sum(axis=-1).astype(np.int64)  # exact: R·2^32 < 2^53
-        return _Packed(wt, m, rows, cols, piece_bits, colsum)
+        return _Packed(wt.reshape((*lead, cols * K32, rows)), m, rows, cols, piece_bits)
 
     def mult_packed(self, c: Elems, base: int, count: int, balanced: bool, packed: object) -> Elems:
         assert isinstance(packed, _Packed)
-        rows, cols = packed.rows, packed.cols
-        # Base 2^16 with B^l = q: the digits are the uint16 limbs u of c + H, less off.
-        # Σ d·W = Σ u·W − off·Σ W, and u's two bytes are exact pieces (R·2^8·2^32 < 2^53).
+        rows, cols, K = packed.rows, packed.cols, self.K
+        # Base 2^16 with B^l = q = 2^(16K): digit i of an entry is limb i of (entry + H) less
+        # off = 2^15, i.e. bytes (lo, hi − 128) — exact pieces, R·2^8·2^32 < 2^53.
         if (
             base != 1 << LIMB_BITS
-            or base**count != self.q
+            or not self._full
+            or count != K
             or rows * 255 * _WORD_MASK >= _EXACT
             or c.shape[-2] * count != rows
         ):
             return super().mult_packed(c, base, count, balanced, packed)
         lead = c.shape[:-2]
-        x2 = c.reshape(-1, self.K)
-        off = base - (base + 1) // 2 if balanced else 0
-        h = off * (base**count - 1) // (base - 1)
-        u = self._add_const(x2, h, count)
-        pieces = np.ascontiguousarray(u).view(np.uint8).reshape((*lead, rows, 2))
-        r = self._packed_product(pieces.astype(np.float64), packed)
+        x2 = c.reshape(-1, K)
+        # (the carry out of limb K−1 of x + H is a multiple of q: it drops)
+        u = self._add_const(x2, self._half_digits, K) if balanced else x2.astype(np.uint16)
+        pairs = u.view(np.uint8).reshape((*lead, rows, 2))  # (lo, hi) byte of every digit
+        x = np.ascontiguousarray(np.swapaxes(pairs, -1, -2), dtype=np.float64)
+        if balanced:
+            x[..., 1, :] -= 1 << 7
+        r = self._packed_product(x, packed)
         w = r[..., 0, :]
         w += r[..., 1, :] << 8
-        if off:
-            w -= off * packed.colsum
-        w = w.reshape(-1, cols, self.K32)
         bits = (rows * LIMB_MASK * _WORD_MASK).bit_length() + 1
-        return self._from_words32(w, bits).reshape((*lead, cols, self.K))
+        return self._from_words32(w.reshape(-1, cols, self.K32), bits).reshape((*lead, cols, K))
 
     def combine_packed(self, d: I64, packed: object) -> Elems:
         assert isinstance(packed, _Packed)
@@ -1017,10 +1018,10 @@ class LimbRing(Ring):
         n_pieces = 1
         while dmax >> (b * n_pieces):
             n_pieces += 1
-        x = np.empty((*lead, rows, n_pieces), dtype=np.float64)
+        x = np.empty((*lead, n_pieces, rows), dtype=np.float64)
         for i in range(n_pieces - 1):
-            x[..., i] = (flat >> (b * i)) & ((1 << b) - 1)
-        x[..., -1] = flat >> (b * (n_pieces - 1))
+            x[..., i, :] = (flat >> (b * i)) & ((1 << b) - 1)
+        x[..., -1, :] = flat >> (b * (n_pieces - 1))
         ri = self._packed_product(x, packed)
         w = ri[..., 0, :]
         for i in range(1, n_pieces):
@@ -1031,11 +1032,10 @@ class LimbRing(Ring):
 
     @staticmethod
     def _packed_product(x: F64, packed: _Packed) -> I64:
-        """(xᵀ·Wᵀ) as int64 (..., pieces, C·K32) for digit pieces x (..., R, pieces)."""
-        # Both operands as transposed views: BLAS streams W once, which is what bounds the
-        # product for large matrices (a thin right-hand side is slower by up to 2×).
-        prod = np.swapaxes(x, -1, -2) @ np.swapaxes(packed.words, -1, -2)
-        return prod.astype(np.int64)
+        """x·W as int64 (..., pieces, C·K32) for C-ordered digit pieces x (..., pieces, R)."""
+        # W is stored transposed (C·K32, R): with x C-ordered, BLAS streams W once; both the
+        # thin right-hand side and a transposed x are up to 2× slower.
+        return (x @ np.swapaxes(packed.words, -1, -2)).astype(np.int64)
 
     def _from_words32(self, w: I64, bits: int) -> I64:
         """Canonical limbs (M, C, K) of 32-bit-word vectors w (M, C, K32), |w| < 2^bits."""
