@@ -29,6 +29,7 @@ import numpy as np
 import numpy.typing as npt
 
 from agent_client.encrypted import EncryptedAgent
+from agent_client.faults import FaultConfig, fault_stats, wrap
 from protocol import keys as K
 from protocol import sim_messages as S
 from protocol.codec import decode, encode
@@ -189,7 +190,9 @@ class _Mailbox:
 class EdgeClient:
     """An agent's end of the edge bus: register, send steps, receive results and errors."""
 
-    def __init__(self, session: zenoh.Session, fleet: str, agent_id: int) -> None:
+    def __init__(
+        self, session: zenoh.Session, fleet: str, agent_id: int, faults: FaultConfig | None = None
+    ) -> None:
         import zenoh
 
         self.fleet = K.validate_fleet(fleet)
@@ -209,6 +212,7 @@ class EdgeClient:
         self._step_pub = session.declare_publisher(
             K.step_key(fleet, agent_id), express=True, **opts
         )
+        self._step_pub = wrap(self._step_pub, faults)  # --drop-rate / --delay-ms, if asked
         self._reg_pub = session.declare_publisher(K.register_key(fleet, agent_id), **opts)
 
     # -- callbacks (zenoh threads) --------------------------------------------------------------
@@ -359,6 +363,7 @@ class AgentConfig:
     register_timeout_s: float = DEFAULT_REGISTER_TIMEOUT_S
     pool_capacity: int = 0
     metrics_out: Path | None = None
+    faults: FaultConfig | None = None
 
     @property
     def deadline_s(self) -> float:
@@ -478,7 +483,7 @@ class AgentDaemon:
                 ),
             )
         )
-        self.edge = EdgeClient(session, config.fleet, config.agent_id)
+        self.edge = EdgeClient(session, config.fleet, config.agent_id, faults=config.faults)
         self.metrics = AgentMetrics()
         self._seq = time.time_ns() // SEQ_CLOCK_NS_PER_SEQ
         self._last_u = np.zeros(2)
@@ -650,6 +655,7 @@ class AgentDaemon:
             "noise_bits_used_max": self.agent.noise_bits_used_max,
             "noise_bits_budget": math.log2(self.params.L / 2),
             "predicted_first_wrong_decryption_step": watch.predicted_failure_step(),
+            "faults": fault_stats(self.edge._step_pub),
         }
 
     def write_metrics(self) -> None:

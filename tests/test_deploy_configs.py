@@ -22,6 +22,8 @@ DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
 TLS_ACL = DEPLOY / "tls-acl"
 PY = [sys.executable, "-m", "heform"]
 CONFIGS = sorted(DEPLOY.rglob("*.json5"))
+# Bound of every wait (TLS handshakes and ACL-filtered declarations are slow on a busy host).
+WAIT_S = 30.0
 needs_openssl = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl missing")
 
 
@@ -76,7 +78,7 @@ def test_tls_acl_router_starts_and_enforces_the_acl(
         )  # fmt: skip
     sessions: list[zenoh.Session] = []
 
-    def connect(name: str, config: Path | None = None, timeout_s: float = 5) -> zenoh.Session:
+    def connect(name: str, config: Path | None = None, timeout_s: float = WAIT_S) -> zenoh.Session:
         opts = ZenohOptions(connect=(endpoint,), config_file=config or tls_dir / f"{name}.json5")
         s = open_session(opts, timeout_s=timeout_s)
         sessions.append(s)
@@ -113,7 +115,7 @@ def test_tls_acl_router_starts_and_enforces_the_acl(
         to_agent1 = edge.declare_publisher("heform/default/agent/1/result")
         to_agent0 = edge.declare_publisher("heform/default/agent/0/result")
         # Subscriptions propagate asynchronously: re-send the allowed messages until they arrive.
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + WAIT_S
         with cond:
             while not (got["edge"] and got["agent1"] and got["agent0"]):
                 assert time.monotonic() < deadline, got
@@ -128,9 +130,9 @@ def test_tls_acl_router_starts_and_enforces_the_acl(
         to_agent1.put(b"for-agent1")
         to_agent0.put(b"fence-agent0")
         with cond:
-            assert cond.wait_for(seen("edge", b"fence-edge"), 10), got
-            assert cond.wait_for(seen("agent0", b"fence-agent0"), 10), got
-            assert cond.wait_for(seen("agent1", b"for-agent1"), 10), got
+            assert cond.wait_for(seen("edge", b"fence-edge"), WAIT_S), got
+            assert cond.wait_for(seen("agent0", b"fence-agent0"), WAIT_S), got
+            assert cond.wait_for(seen("agent1", b"for-agent1"), WAIT_S), got
             assert b"agent0-forged" not in got["edge"]  # no impersonation
             assert not got["spy"]  # results only reach their own agent
         for s in subs:
@@ -145,5 +147,6 @@ def test_tls_acl_router_starts_and_enforces_the_acl(
             s.close()
         router.send_signal(signal.SIGTERM)
         rc = router.wait(15)
+        print(log.read_text()[-3000:])  # shown by pytest only when the test fails
     assert rc == 0, log.read_text()
     assert not port_accepting("127.0.0.1", port)

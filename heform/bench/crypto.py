@@ -93,7 +93,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--quick", action="store_true", help=f"only N in {QUICK_N}, fewer samples (tests)"
     )
     parser.add_argument(
-        "--samples", type=int, default=None, metavar="K", help="samples per median (7; quick 3)"
+        "--samples", type=int, default=None, metavar="K", help="samples per median (15; quick 3)"
     )
     parser.add_argument(
         "--n", type=int, nargs="+", default=None, metavar="N", help=f"key lengths {FULL_N}"
@@ -595,7 +595,7 @@ def run(args: argparse.Namespace) -> int:
     """Measure every (family, N, op) row; print a table, or JSON with --json."""
     late = _set_blas_threads(args.threads)
     ns = tuple(args.n) if args.n else (QUICK_N if args.quick else FULL_N)
-    samples = args.samples or (3 if args.quick else 7)
+    samples = args.samples or (3 if args.quick else 15)
     deadline = args.deadline or (5.0 if args.quick else 60.0)
     families = tuple(args.family) if args.family else FAMILIES
     eclib = None if args.no_eclib else _load_eclib()

@@ -21,6 +21,7 @@ log = logging.getLogger("heform.agent")
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the agent flags (plus the shared zenoh and rerun flags)."""
+    from agent_client.faults import add_fault_arguments
     from heform.rerun_sink import add_rerun_arguments
     from heform.zenoh_config import add_zenoh_arguments
 
@@ -83,6 +84,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="write the agent's metrics JSON here on exit",
     )  # fmt: skip
     parser.add_argument("--log-level", default="INFO", metavar="LEVEL", help="default INFO")
+    add_fault_arguments(parser)
     add_rerun_arguments(parser)
     add_zenoh_arguments(parser)
 
@@ -90,6 +92,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Generate the key, register, run the control loop, write metrics on exit."""
     from agent_client.daemon import AgentConfig, AgentDaemon, RegistrationError, SimLink, run_agent
+    from agent_client.faults import faults_from_args
     from agent_client.keyfile import KeyFileError
     from heform.rerun_sink import (
         APP_ID,
@@ -130,6 +133,7 @@ def run(args: argparse.Namespace) -> int:
             register_timeout_s=args.register_timeout,
             pool_capacity=args.pool_capacity,
             metrics_out=args.metrics_out,
+            faults=faults_from_args(args),
         )
         config.scenario()  # refuse a bad graph / mismatch / id before opening anything
         mode = mode_from_args(args)

@@ -859,12 +859,14 @@ class LimbRing(Ring):
             for j in range(words):
                 cj = np.uint64((const >> (64 * j)) & ((1 << 64) - 1))
                 s = w[:, j] + cj
-                c = s < cj
+                last = j == words - 1  # its carry out lies beyond the limbs returned
+                c = None if last else s < cj
                 if carry is not None:
                     s += carry
-                    c |= s < carry
+                    if c is not None:
+                        c |= s < carry
                 w[:, j] = s
-                carry = c.astype(np.uint64)
+                carry = None if c is None else c.astype(np.uint64)
         return u[:, :limbs]
 
     @staticmethod
