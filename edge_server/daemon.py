@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final, Literal
 
 from edge_server.cache import RegistrationCache
+from edge_server.replicas import ReplicaSet
 from protocol import keys as K
 from protocol.codec import decode, encode, error_reply
 from protocol.control import dataflow as df
@@ -380,6 +381,8 @@ class EdgeDaemon:
         self._started = time.monotonic()
         self._in_flight = 0
         self._in_flight_lock = threading.Lock()
+        # Which agents this replica serves when several edges share the fleet (replicas.py).
+        self.replicas: ReplicaSet | None = None
         # Agent ids that ever registered here (at most 65536 ints): an id never seen gets
         # UNKNOWN_AGENT, a known id whose key set is gone (evicted, replaced) UNKNOWN_KEY_SET.
         self._known_agents: set[int] = set()
@@ -399,6 +402,14 @@ class EdgeDaemon:
             t = threading.Thread(target=self._dispatch, args=(worker,), name=f"edge-w{i}")
             t.start()
             self._threads.append(t)
+        self.replicas = ReplicaSet(
+            self.session,
+            cfg.fleet,
+            cfg.edge_id,
+            reply_error=self._reply_error,
+            requeue=lambda kind, agent_id, data: self._queue.put(Task(kind, agent_id, data)),
+        )
+        self.replicas.start()  # knows the other replicas before the first request
         self._accepting.set()
         self._subscribers = [
             self.session.declare_subscriber(K.register_pattern(cfg.fleet), self._on_register),
@@ -426,6 +437,8 @@ class EdgeDaemon:
         for sub in self._subscribers:
             with contextlib.suppress(Exception):
                 sub.undeclare()
+        if self.replicas is not None:
+            self.replicas.close()
         deadline = time.monotonic() + self.config.drain_s
         while (self._queue.qsize() or self._busy()) and time.monotonic() < deadline:
             time.sleep(0.01)  # bounded drain: the workers are finishing real work
@@ -457,6 +470,8 @@ class EdgeDaemon:
                     pub.undeclare()
             self._publishers.clear()
         summary = self.metrics.summary()
+        if self.replicas is not None:
+            summary["replicas"] = self.replicas.summary()
         log.info("edge %s stopped (%d queued refused): %s", self.config.edge_id, refused, summary)
         if self.config.metrics_out is not None:
             self.config.metrics_out.write_text(json.dumps(summary, indent=1, sort_keys=True))
@@ -474,7 +489,10 @@ class EdgeDaemon:
         except ProtocolError as exc:
             log.warning("ignoring sample on %s: %s", sample.key_expr, exc.message)
             return
-        task = Task(kind, agent_id, sample.payload.to_bytes())
+        payload = sample.payload.to_bytes()
+        if self.replicas is not None and not self.replicas.admit(kind, agent_id, payload):
+            return  # another replica's agent, or ours but not settled yet
+        task = Task(kind, agent_id, payload)
         depth = self._queue.qsize()
         if depth >= MAX_QUEUE:
             self._reply_error(agent_id, ProtocolError(ErrorCode.INTERNAL, "edge overloaded"))
@@ -500,6 +518,10 @@ class EdgeDaemon:
                     task.agent_id, ProtocolError(ErrorCode.INTERNAL, "edge shutting down")
                 )
                 continue
+            if self.replicas is not None and not self.replicas.serving(
+                task.kind, task.agent_id, task.payload
+            ):
+                continue  # ownership moved while queued: the new owner answers
             with self._in_flight_lock:
                 self._in_flight += 1
             try:

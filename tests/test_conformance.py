@@ -45,14 +45,7 @@ CLI_S: Final[float] = 60.0
 POLL_S: Final[float] = 0.05
 
 #: (worker pool, case) → what the edge does wrong; each is a strict xfail
-KNOWN_EDGE_BUGS: Final[dict[tuple[str, str], str]] = {
-    **{
-        (pool, "unknown_agent"): "edge answers UNKNOWN_KEY_SET, never UNKNOWN_AGENT (§2, §7)"
-        for pool in ("thread", "process")
-    },
-    ("thread", "wrong_param_set"): "thread workers drop seq from block-check errors",
-    ("thread", "out_of_range"): "thread workers drop seq from block-check errors",
-}
+KNOWN_EDGE_BUGS: Final[dict[tuple[str, str], str]] = {}
 
 
 @dataclass

@@ -542,16 +542,22 @@ class LimbRing(Ring):
         return ok
 
     def _reduce(self, z: I64, bits: int = 62) -> I64:
-        """Canonical limbs of Σ z_t 2^(16t) mod q for int64 limbs (..., T), |z_t| < 2^bits."""
+        """Canonical limbs of Σ z_t 2^(16t) mod q for int64 limbs (..., T), |z_t| < 2^bits.
+
+        z is scratch: the power-of-two path works in place on it.
+        """
         lead, cols = z.shape[:-1], z.shape[-1]
         z2 = z.reshape(-1, cols)
         if self.pow2:
             # 2^(16t) ≡ 0 for t >= K: drop those limbs, carry, mask the top.
-            x = np.zeros((z2.shape[0], self.K), dtype=np.int64)
-            x[:, : min(cols, self.K)] = z2[:, : self.K]
+            if cols >= self.K:
+                x = z2[:, : self.K]
+            else:
+                x = np.zeros((z2.shape[0], self.K), dtype=np.int64)
+                x[:, :cols] = z2
             _carry(x)
             x[:, -1] &= self.top_mask
-            return x.reshape((*lead, self.K))
+            return np.ascontiguousarray(x).reshape((*lead, self.K))
         return self._canon_f(self._split_fold(z2, bits)).reshape((*lead, self.K))
 
     def _canon_small(self, z: I64) -> I64:
