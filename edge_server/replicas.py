@@ -309,9 +309,7 @@ class ReplicaSet:
         if kind == "step" and any(
             rendezvous_owner(v.members, self.fleet, agent_id) == self.edge_id for v in self._views
         ):
-            # Ours until a moment ago: the new owner may not have seen this step (it may not
-            # have been subscribed yet), so tell the agent now rather than let it time out.
-            return "refuse"
+            return "refuse"  # ours until a moment ago (the caller decides what that means)
         return "drop"
 
     def admit(self, kind: TaskKind, agent_id: int, payload: bytes) -> bool:
@@ -320,7 +318,9 @@ class ReplicaSet:
             verdict = self._decide_locked(kind, agent_id, self._clock())
         if verdict == "serve":
             return True
-        self._unserved(kind, agent_id, payload, verdict)
+        # Arrived after this replica saw the new owner's token, hence (the router forwards in
+        # order) after the new owner subscribed: it has the step and answers it once settled.
+        self._unserved(kind, agent_id, payload, "drop" if verdict == "refuse" else verdict)
         return False
 
     def serving(self, kind: TaskKind, agent_id: int, payload: bytes) -> bool:
@@ -331,6 +331,8 @@ class ReplicaSet:
                 self.counters.dropped_at_dispatch += 1
         if verdict == "serve":
             return True
+        # "refuse": queued while ours, so it may have reached the router before the new owner
+        # subscribed; an error now (never a result) makes the agent retry with the new owner.
         self._unserved(kind, agent_id, payload, verdict)
         return False
 

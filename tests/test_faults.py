@@ -280,10 +280,10 @@ def test_two_replicas_take_over_a_killed_one_within_a_second(tmp_path: Path) -> 
         f.wait_sim_t(f.obs.sim_t + 50)
         t_back = time.monotonic()
         f.start_edge(victim)  # it comes back and takes its share again
-        wait_until(
-            lambda: all(f.obs.first_result(i, t_back, victim) for i in moved), 10, "handback"
-        )
-        handback = [f.obs.first_result(i, t_back, victim) - t_back for i in moved]  # type: ignore[operator]
+        t_up = f.obs.token_time(victim, "PUT", t_back)
+        assert t_up is not None
+        wait_until(lambda: all(f.obs.first_result(i, t_up, victim) for i in moved), 10, "handback")
+        handback = [f.obs.first_result(i, t_up, victim) - t_up for i in moved]  # type: ignore[operator]
         out = f.finish()
         _check_replies(f)
     _report(
@@ -313,10 +313,11 @@ def test_agent_kill9_and_restart_makes_a_new_key_and_rejoins(tmp_path: Path) -> 
         f.start_agent(0, seed=None)  # no --seed, no key file: a brand-new key
         wait_until(lambda: f.obs.acked([0], t_kill), 60, "agent 0 registered again")
         with f.obs.lock:
-            new_ksid = next(k for t, a, k, _ in f.obs.acks if a == 0 and t > t_kill)
-        wait_until(lambda: f.obs.first_result(0, t_kill) is not None, 30, "agent 0 stepping")
-        t_result = f.obs.first_result(0, t_kill)
+            t_ack, new_ksid = next((t, k) for t, a, k, _ in f.obs.acks if a == 0 and t > t_kill)
+        wait_until(lambda: f.obs.first_result(0, t_ack) is not None, 30, "agent 0 stepping")
+        t_result = f.obs.first_result(0, t_ack)
         out = f.finish()
+        f.stop("edge-1")
         edge = f.edge_metrics()
     _report(
         "agent kill -9 + restart",

@@ -13,9 +13,8 @@ measured time of that very step, or a measured time replayed (see ``keylength``)
 
 from __future__ import annotations
 
-import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Final, Protocol
 
@@ -208,24 +207,3 @@ class ReplayStepper:
         """u computed now, τ resampled from the measurements."""
         u, _ = self.values.step(measurement)
         return u, float(self.taus[self.rng.integers(len(self.taus))])
-
-
-def delay_sweep(
-    scenario: Scenario,
-    taus: Sequence[float],
-    config: AsyncConfig,
-    metric: Callable[[AsyncTrace], float],
-) -> list[float]:
-    """``metric`` of the plaintext delay model for each constant τ (cheap: no encryption)."""
-    out = []
-    for tau in taus:
-        steppers = [ConstantDelayStepper(scenario, i, tau) for i in range(scenario.graph.n_agents)]
-        out.append(metric(simulate(scenario, steppers, config)))
-    return out
-
-
-def stability_note(tau_limit: float) -> str:
-    """One line on the delay limit found by the sweep."""
-    if math.isinf(tau_limit):
-        return "no divergence in the swept range"
-    return f"the delayed loop diverges for τ ≳ {tau_limit:.2f} s"

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import importlib.util
 import json
-import math
 import os
 import subprocess
 import sys
@@ -146,6 +145,7 @@ def find_trace(paths: list[Path]) -> dict[str, list[float]] | None:
     """The first ``"trace"`` entry found (recursively) in the given JSON files, as series."""
 
     def walk(x: Any) -> Any:
+        """Depth-first search for a usable "trace" value."""
         if isinstance(x, dict):
             if "trace" in x:
                 s = _series_from(x["trace"])
@@ -423,8 +423,3 @@ def run_convergence(cfg: ConvergenceConfig, out_dir: Path) -> dict[str, Any]:
     }
     write_json(out_dir / "convergence.json", summary)
     return summary
-
-
-def finite_or_none(x: float) -> float | None:
-    """inf/NaN → None."""
-    return x if math.isfinite(x) else None

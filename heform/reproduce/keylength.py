@@ -29,7 +29,7 @@ import os
 import zlib
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any, Final, Literal
@@ -859,8 +859,3 @@ def _plot(
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
-
-
-def with_overrides(cfg: KeylengthConfig, **kw: Any) -> KeylengthConfig:
-    """A copy with some fields replaced."""
-    return replace(cfg, **kw)

@@ -133,6 +133,7 @@ def band_gap(a: Band, b: Band, slack: int = 0) -> float:
         return math.inf
 
     def envelope(x: Band) -> tuple[F64, F64]:
+        """Running min of lo and max of hi over ±slack samples (edges held)."""
         if slack <= 0:
             return x.lo, x.hi
         lo = np.pad(x.lo, slack, mode="edge")

@@ -978,8 +978,11 @@ class LimbRing(Ring):
             return None
         lead = m.shape[:-3]
         K32 = self.K32
-        u = np.zeros((*m.shape[:-1], 2 * K32), dtype=np.uint16)
-        u[..., :K] = m
+        if K == 2 * K32:
+            u = m.astype(np.uint16)
+        else:  # pad an odd limb count to whole 32-bit words
+            u = np.zeros((*m.shape[:-1], 2 * K32), dtype=np.uint16)
+            u[..., :K] = m
         # Rows in entry-major order (entry j, digit i) to match digits()' layout, stored
         # transposed: the product is then a contiguous matrix times a thin one.
         w = u.view(np.uint32).reshape((*lead, n_digits, rows // n_digits, cols * K32))
