@@ -510,6 +510,7 @@ class EdgeDaemon:
     # -- dispatch --------------------------------------------------------------------------
     def _dispatch(self, worker: InlineWorker | ProcessWorker) -> None:
         while True:
+            task = None  # let go of the last payload (up to 64 MiB) while waiting for the next
             task = self._queue.get()
             if task is None:
                 return
@@ -675,7 +676,16 @@ class EdgeDaemon:
             msg.message,
         )
         try:
-            self._publish(K.error_key(self.config.fleet, agent_id), encode(msg))
+            import zenoh
+
+            # No declared publisher: any sender can name any agent id, and each declared key
+            # costs the session ~6 KiB for good, even undeclared (tests/test_fuzz_edge.py).
+            self.session.put(
+                K.error_key(self.config.fleet, agent_id),
+                encode(msg),
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                express=True,
+            )
         except Exception:
             log.exception("could not publish an error reply to agent %d", agent_id)
 

@@ -60,9 +60,12 @@ Verdict = Literal["serve", "hold", "refuse", "drop"]
 DEFAULT_SETTLE_S: Final[float] = 0.25
 # The tick thread's period: handover answers go out at most this late after settle_s.
 TICK_S: Final[float] = 0.05
-# A tick this late means this process was frozen (SIGSTOP, a VM pause) or starved: others may
-# have taken its agents meanwhile, so it re-settles. Must stay below the zenoh lease (>= 1 s).
+# A tick this late, during which the process used almost no CPU, means it was frozen (SIGSTOP,
+# a VM pause): others may have taken its agents meanwhile, so it re-settles. A merely starved
+# Python thread does not count: zenoh's own threads kept the lease, and the CPU time shows it.
+# GAP_S must stay below the zenoh lease (>= 1 s).
 GAP_S: Final[float] = 0.5
+FREEZE_CPU_FRACTION: Final[float] = 0.05
 # How often the liveliness view is re-read with a query, in case an event was missed.
 RECONCILE_S: Final[float] = 2.0
 RECONCILE_TIMEOUT_S: Final[float] = 1.0
@@ -157,6 +160,7 @@ class ReplicaSet:
         requeue: Callable[[TaskKind, int, bytes], None],
         settle_s: float = DEFAULT_SETTLE_S,
         clock: Callable[[], float] = time.monotonic,
+        cpu_clock: Callable[[], float] = time.process_time,
     ) -> None:
         if settle_s < 0:
             raise ValueError(f"settle_s must be >= 0, got {settle_s}")
@@ -167,12 +171,15 @@ class ReplicaSet:
         self._reply_error = reply_error
         self._requeue = requeue
         self._clock = clock
+        self._cpu_clock = cpu_clock
         self._lock = threading.Lock()
         now = clock()
         self._others: dict[str, float] = {}  # other live replicas → when last seen (PUT/query)
         self._views: list[_View] = [_View(now, frozenset({edge_id}))]
         self._epoch: float | None = now  # trusted to serve since; None while without a router
         self._last_tick = now
+        self._last_tick_cpu = cpu_clock()
+        self._own_token = False  # our own token, as our liveliness subscriber sees it
         self._scan_at: float | None = now + settle_s
         self._pending: OrderedDict[int, _Pending] = OrderedDict()
         self._held_bytes = 0
@@ -192,6 +199,7 @@ class ReplicaSet:
         with self._lock:
             now = self._clock()
             self._epoch = self._last_tick = now
+            self._last_tick_cpu = self._cpu_clock()
             self._scan_at = now + self.settle_s
         for target, name in ((self._tick_loop, "tick"), (self._reconcile_loop, "reconcile")):
             t = threading.Thread(target=target, name=f"edge-replicas-{name}", daemon=True)
@@ -227,10 +235,21 @@ class ReplicaSet:
             edge_id = K.parse_edge_key(str(sample.key_expr), self.fleet).edge_id
         except ProtocolError:
             return
-        if edge_id == self.edge_id:
-            return  # this replica is always in its own view
+        put = sample.kind == zenoh.SampleKind.PUT
+        if edge_id == self.edge_id:  # always in our own view; its events tell our presence
+            with self._lock:
+                if put and not self._own_token:
+                    # Others see us from now on (first declaration, or back after the router
+                    # dropped our session): wait for them to notice before taking agents.
+                    self._resettle_locked(self._clock(), "own token visible")
+                elif not put and self._epoch is not None:
+                    self._epoch = None
+                    self.counters.resettles += 1
+                    log.warning("replica %s: own token gone; serving nobody", self.edge_id)
+                self._own_token = put
+            return
         with self._lock:
-            if sample.kind == zenoh.SampleKind.PUT:
+            if put:
                 self._others[edge_id] = self._clock()
             else:
                 self._others.pop(edge_id, None)
@@ -286,12 +305,19 @@ class ReplicaSet:
         """Owner without a break for settle_s, trusted for settle_s (lock held)."""
         if self._epoch is None or now - self._epoch < self.settle_s:
             return False
-        if now - self._last_tick > GAP_S:
+        if self._frozen_locked(now):
             return False  # frozen until a moment ago: the tick thread re-settles
         self._prune_locked(now)
         return all(
             rendezvous_owner(v.members, self.fleet, agent_id) == self.edge_id for v in self._views
         )
+
+    def _frozen_locked(self, now: float) -> bool:
+        """The process stood still since the last tick (a late tick with ~no CPU used)."""
+        wall = now - self._last_tick
+        if wall <= GAP_S:
+            return False
+        return self._cpu_clock() - self._last_tick_cpu < FREEZE_CPU_FRACTION * wall
 
     def _owner_now_locked(self, agent_id: int) -> bool:
         """Owner in the current view and connected (lock held)."""
@@ -407,9 +433,10 @@ class ReplicaSet:
         answers: list[tuple[int, _Pending]] = []
         with self._lock:
             now = self._clock()
-            if now - self._last_tick > GAP_S:
-                self._resettle_locked(now, f"paused for {now - self._last_tick:.2f} s")
+            if self._frozen_locked(now):
+                self._resettle_locked(now, f"frozen for {now - self._last_tick:.2f} s")
             self._last_tick = now
+            self._last_tick_cpu = self._cpu_clock()
             if connected is False and self._epoch is not None:
                 self._epoch = None
                 self.counters.resettles += 1

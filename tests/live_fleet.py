@@ -454,6 +454,7 @@ def baseline(duration: float = 30.0, world: str = "pymunk") -> dict[str, Any]:
         f.start_agents()
         f.start_sim(duration=duration, world=world)
         out = f.finish()
+        out["edge_rss_kib"] = f.procs["edge-1"].rss_kib()  # the edge's working set after a run
     assert out["missed_deadlines"] == 0
     return out
 

@@ -91,6 +91,7 @@ class _Harness:
 
     me: str = "edge-a"
     now: float = 100.0
+    cpu: float = 0.0
     errors: list[tuple[int, ProtocolError]] = field(default_factory=list)
     requeued: list[tuple[str, int, bytes]] = field(default_factory=list)
     rs: ReplicaSet = field(init=False)
@@ -98,15 +99,17 @@ class _Harness:
     def __post_init__(self) -> None:
         session: Any = type("S", (), {"info": _FakeInfo()})()
         self.rs = ReplicaSet(
-            session, "f", self.me, settle_s=0.25, clock=lambda: self.now,
+            session, "f", self.me, settle_s=0.25,
+            clock=lambda: self.now, cpu_clock=lambda: self.cpu,
             reply_error=lambda a, e: self.errors.append((a, e)),
             requeue=lambda k, a, p: self.requeued.append((k, a, p)),
         )  # fmt: skip
 
     def advance(self, dt: float, step_s: float = 0.05) -> None:
-        """Move the clock forward, ticking like the tick thread."""
+        """Move the clock forward, ticking like the tick thread (and using some CPU)."""
         for _ in range(round(dt / step_s)):
             self.now += step_s
+            self.cpu += step_s / 2
             self.rs.tick()
 
     def token(self, edge: str, put: bool) -> None:
@@ -169,6 +172,30 @@ def test_a_joining_replica_waits_for_the_others_to_see_it() -> None:
     assert h.rs.admit("step", theirs, _step(1))  # alone: serves everyone
     h.token("edge-a", put=True)
     assert not h.rs.admit("step", theirs, _step(2))  # edge-a took it: stop at once
+
+
+def test_a_starved_but_running_replica_keeps_serving() -> None:
+    h = _Harness()
+    h.advance(0.3)
+    h.now += GAP_S + 1.0  # a late tick, but the process was busy (CPU time went on)
+    h.cpu += 1.0
+    assert h.rs.admit("step", 3, _step(1))
+    h.advance(0.1)
+    assert h.rs.counters.resettles == 0
+
+
+def test_own_token_lost_and_back_means_resettle() -> None:
+    h = _Harness()
+    h.token("edge-a", put=True)
+    h.advance(0.3)
+    assert h.rs.admit("step", 3, _step(1))
+    h.token("edge-a", put=False)  # the router dropped our session
+    assert not h.rs.admit("step", 3, _step(2))
+    h.token("edge-a", put=True)
+    assert not h.rs.admit("step", 3, _step(3))  # others must see us first
+    h.advance(0.3)
+    assert h.rs.admit("step", 3, _step(4))
+    assert [r[2] for r in h.requeued] == [_step(3)]
 
 
 def test_a_frozen_replica_resettles_before_serving() -> None:
