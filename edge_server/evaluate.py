@@ -14,7 +14,6 @@ import numpy as np
 from protocol.control.dataflow import EdgeInput, EdgeOutput, EvalKeys
 from protocol.crypto.errors import CiphertextShapeError
 from protocol.crypto.lwe import Ciphertext, Context, Enc2Ciphertext
-from protocol.crypto.ring import LimbRing
 
 
 def _stack(ctx: Context, cts: Sequence[Ciphertext]) -> Ciphertext:
@@ -32,15 +31,17 @@ def _pair(ctx: Context, c: Ciphertext) -> Ciphertext:
 
 
 def mult_shared(ctx: Context, m: Enc2Ciphertext, c: Ciphertext) -> Ciphertext:
-    """×_C of one Enc2 multiplier (message shape ()) with every ciphertext of a batch."""
+    """×_C of one Enc2 multiplier (message shape ()) with every ciphertext of a batch.
+
+    The multiplier is an evaluation key that lives for the whole session, so its packed form
+    is built once (cached on the ciphertext) and reused for every row and every step.
+    """
     if m.shape != ():
         raise CiphertextShapeError(f"shared multiplier must encrypt one integer, got {m.shape}")
-    d = ctx.digits(c)  # (..., rows)
-    flat = d.reshape(-1, d.shape[-1])
-    mat = m.float_view if isinstance(ctx.ring, LimbRing) else m.data
-    out = [ctx.ring.combine(row, mat) for row in flat]
-    data = np.stack(out).reshape((*c.data.shape[: len(c.shape)], *out[0].shape))
-    return Ciphertext(ctx.params, data)
+    lead = c.shape
+    flat = c.data.reshape((-1, *c.data.shape[len(lead) :]))
+    out = [ctx.mult(m, Ciphertext(ctx.params, row)).data for row in flat]
+    return Ciphertext(ctx.params, np.stack(out).reshape((*lead, *out[0].shape)))
 
 
 def _chain(
@@ -68,8 +69,7 @@ def evaluate_step(ctx: Context, keys: EvalKeys, edges: Sequence[EdgeInput]) -> l
         keys.c1,
     )
     est_idx = [i for i, e in enumerate(edges) if e.estimator is not None]
-    comp: Ciphertext | None = None
-    xi_next: Ciphertext | None = None
+    comp = xi_next = Ciphertext(ctx.params, grad.data[:0])  # replaced when any edge estimates
     if est_idx:
         ests = [edges[i].estimator for i in est_idx]
         comp = _chain(
@@ -87,7 +87,6 @@ def evaluate_step(ctx: Context, keys: EvalKeys, edges: Sequence[EdgeInput]) -> l
         g = Ciphertext(ctx.params, grad.data[i])
         if i in est_idx:
             j = est_idx.index(i)
-            assert comp is not None and xi_next is not None
             out.append(
                 EdgeOutput(
                     e.edge,

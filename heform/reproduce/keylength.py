@@ -78,6 +78,8 @@ TRACE_EDGE: Final[int] = 0  # edge 1→2: agent 1's distance to agent 2
 PAPER_NS: Final[tuple[int, ...]] = (30, 60, 90, 120)
 EXT_NS: Final[tuple[int, ...]] = (256, 512, 1024)
 VALUES_PRESET: Final[str] = "fast@N10"
+# Long enough for the delay-free loop to settle (≈ 7.2 s) with margin; the full run uses 20 s.
+QUICK_HORIZON: Final[float] = 12.0
 FIXED_TIME: Final[float] = 5.0
 # Bands are compared with one sampling period of slack in time (Ts / output grid step) and the
 # 5 mm settling tolerance in error: a sampled loop's timing is only defined to within Ts.
@@ -156,12 +158,13 @@ def full_config(runs: int | None = None, seed: int = 0, workers: int = 2) -> Key
 
 
 def quick_config(runs: int | None = None, seed: int = 0, workers: int = 2) -> KeylengthConfig:
-    """CI-sized: N = 30 and 120, a few runs, τ from sampled real steps."""
+    """CI-sized: N = 30 and 120, a few runs, τ from sampled real steps, a 12 s horizon."""
     return KeylengthConfig(
         series=_series((30, 120), ()),
         runs=runs or 5,
         live_runs=0,
-        samples=3,
+        samples=2,
+        horizon=QUICK_HORIZON,
         seed=seed,
         workers=workers,
         quick=True,

@@ -79,8 +79,8 @@ def quick_timing(samples: int | None = None, seed: int = 0) -> TimingConfig:
         fast_ns=(256,),
         samples=samples or 5,
         budget_s=1.5,
-        min_samples=2,
-        skip_call_s=4.0,
+        min_samples=1,
+        skip_call_s=2.0,
         seed=seed,
         quick=True,
     )

@@ -92,6 +92,8 @@ class ZeroPool:
                 out.append(self._items.popleft())
             self._cond.notify_all()
         missing = count - len(out)
+        if count == 1 and not missing:
+            return out[0][None]  # the popped block is ours alone: a view, no 17 MB copy
         if missing:
             self.misses += missing
             fresh = self.ctx.enc_zero_block(self._sk, missing, self._miss_rng)
