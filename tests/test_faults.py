@@ -251,7 +251,9 @@ def test_edge_kill9_and_restart_agents_ride_through(tmp_path: Path) -> None:
         bound=bound,
         registrations=[a["registrations"] for a in out["agents"]],
     )
-    assert all(1 <= m <= bound for m in missed), (missed, bound)
+    # An agent whose step was in flight at the kill misses that one; one that was waiting for
+    # the world may get its next step through the new edge and miss none.
+    assert sum(missed) >= 1 and all(m <= bound for m in missed), (missed, bound)
     assert all(a["registrations"] >= 2 for a in out["agents"])
     assert out["steps"] == 300
     assert_converged(out, tol_mu=2e-3, tol_d=2e-3)

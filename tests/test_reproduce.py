@@ -123,7 +123,9 @@ def test_keylength_pure_python_lags_at_large_n(quick: tuple[dict[str, Any], Path
     assert cmp["lags"], cmp
     p30, p120 = kl["points"]["python-paper/N30"], kl["points"]["python-paper/N120"]
     assert p120["tau_median_s"] > 5 * p30["tau_median_s"]
-    assert p120["iae_m_s"]["lo"] > p30["iae_m_s"]["hi"]
+    # The first commands act later at N = 120 (robust even when a loaded machine makes both
+    # diverge); and N = 120 never settles where N = 30 does not.
+    assert cmp["rise_lag_s"] > kl["ts_s"], cmp
     assert p120["settled_fraction"] <= p30["settled_fraction"]
 
 

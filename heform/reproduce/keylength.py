@@ -84,6 +84,7 @@ FIXED_TIME: Final[float] = 5.0
 # Bands are compared with one sampling period of slack in time (Ts / output grid step) and the
 # 5 mm settling tolerance in error: a sampled loop's timing is only defined to within Ts.
 TS_SAMPLES: Final[int] = 20
+TS: Final[float] = 0.1
 # Sampled steps are preceded by one untimed (but checked) step: one-off first-use costs.
 WARMUP_STEPS: Final[int] = 1
 # Band CSV resolution (the plot uses the full 5 ms grid).
@@ -428,7 +429,17 @@ def _metrics(t: F64, rec: RunRecord, fixed_time: float) -> dict[str, float]:
         "overshoot": peak_overshoot(e),
         "iae": integrated_abs_error(t, e, DIVERGED_ERROR),
         "abs_error_at_fixed_time": abs(float(e[j])) if np.isfinite(e[j]) else math.inf,
+        "rise_time": rise_time(t, e),
     }
+
+
+def rise_time(t: F64, e: F64) -> float:
+    """First time |e| ≤ |e(0)|/2 (inf if never): when the first commands have acted.
+
+    Unlike settling time or IAE it orders runs by delay even when they all end up diverging.
+    """
+    hit = np.flatnonzero(np.abs(e) <= 0.5 * abs(float(e[0])))
+    return float(t[hit[0]]) if hit.size else math.inf
 
 
 def _motionless(e: F64) -> bool:
@@ -472,6 +483,8 @@ def _summarize(p: Point, t: F64, cfg: KeylengthConfig) -> dict[str, Any]:
         "peak_overshoot_max_m": max((m["overshoot"] for m in ms), default=None),
         "iae_m_s": _ci([m["iae"] for m in ms], cfg.seed),
         "abs_error_at_fixed_time_m": _ci([m["abs_error_at_fixed_time"] for m in ms], cfg.seed),
+        "rise_time_s": _ci([m["rise_time"] for m in ms], cfg.seed),
+        "rise_time_unreached_runs": sum(1 for m in ms if not math.isfinite(m["rise_time"])),
         "diverged_runs_at_fixed_time": sum(
             1 for m in ms if not math.isfinite(m["abs_error_at_fixed_time"])
         ),
@@ -535,7 +548,7 @@ def run_keylength(cfg: KeylengthConfig, out_dir: Path) -> dict[str, Any]:
     sweep = _sweep(cfg)
     summary_points = {f"{p.series.key}/N{p.n}": _summarize(p, t, cfg) for p in points}
     bands = {(p.series.key, p.n): Band(np.stack([r.error for r in p.runs])) for p in points}
-    comparisons = _comparisons(points, bands, summary_points)
+    comparisons = _comparisons(points, bands, summary_points, cfg.horizon)
     summary: dict[str, Any] = {
         "figure": "keylength",
         "quick": cfg.quick,
@@ -547,7 +560,7 @@ def run_keylength(cfg: KeylengthConfig, out_dir: Path) -> dict[str, Any]:
             "initial_error_m": float(points[0].runs[0].error[0]),
         },
         "horizon_s": cfg.horizon,
-        "ts_s": 0.1,
+        "ts_s": TS,
         "runs_per_point": cfg.runs,
         "live_runs_per_project_point": cfg.live_runs,
         "values": f"real encrypted steps; replay runs on {cfg.values_preset} (exact decryption)",
@@ -559,6 +572,10 @@ def run_keylength(cfg: KeylengthConfig, out_dir: Path) -> dict[str, Any]:
         "intervals": "95 % percentile bootstrap of the mean over runs; bands are the 2.5–97.5 "
         "percentiles over runs at each time",
         "fixed_time_s": cfg.fixed_time,
+        "lag_definition": (
+            "lags: the rise time (first |e| ≤ |e(0)|/2) interval starts more than Ts after the "
+            "other's ends, or the IAE interval lies above the other's by more than 5 mm × horizon"
+        ),
         "overlap_definition": (
             "two bands overlap when, at every time, each lies within 5 mm of the other's "
             "envelope over ±Ts; band_gap_m is the same without the time slack"
@@ -579,9 +596,14 @@ def run_keylength(cfg: KeylengthConfig, out_dir: Path) -> dict[str, Any]:
 
 
 def _comparisons(
-    points: list[Point], bands: dict[tuple[str, int], Band], summ: dict[str, Any]
+    points: list[Point], bands: dict[tuple[str, int], Band], summ: dict[str, Any], horizon: float
 ) -> dict[str, Any]:
-    """Each point against the smallest N of its series: band gap and lag in IAE and settling."""
+    """Each point against the smallest N of its series: band gap, and whether it lags.
+
+    It lags when its first commands act more than one Ts later (rise-time intervals), or when
+    its integrated |error| exceeds the other's by more than 5 mm held over the whole horizon
+    (IAE intervals): differences below the loop's time and error resolution do not count.
+    """
     out: dict[str, Any] = {}
     first: dict[str, Point] = {}
     for p in points:
@@ -599,9 +621,21 @@ def _comparisons(
             "band_gap_within_one_ts_m": gap_ts,
             "bands_overlap": gap_ts <= SETTLE_ABS,
             "iae_lag_m_s": (b["iae_m_s"]["mean"] or 0.0) - (a["iae_m_s"]["mean"] or 0.0),
-            "lags": (b["iae_m_s"]["lo"] or 0.0) > (a["iae_m_s"]["hi"] or 0.0),
+            "rise_lag_s": _rise_lag(a, b),
+            "lags": _rise_lag(a, b) > TS
+            or (b["iae_m_s"]["lo"] or 0.0) - (a["iae_m_s"]["hi"] or 0.0) > SETTLE_ABS * horizon,
         }
     return out
+
+
+def _rise_lag(a: dict[str, Any], b: dict[str, Any]) -> float:
+    """How much later b's rise-time interval starts than a's ends (≤ 0: no clear lag)."""
+    ra, rb = a["rise_time_s"], b["rise_time_s"]
+    if a["rise_time_unreached_runs"] == a["runs"]:
+        return -math.inf
+    if b["rise_time_unreached_runs"] == b["runs"]:
+        return math.inf
+    return float(rb["lo"]) - float(ra["hi"])
 
 
 def _write_csvs(
@@ -624,6 +658,7 @@ def _write_csvs(
                     m["overshoot"],
                     m["iae"],
                     m["abs_error_at_fixed_time"],
+                    m["rise_time"],
                     r.diverged_at,
                     r.steps,
                     r.tau_median,
@@ -643,6 +678,7 @@ def _write_csvs(
             "peak_overshoot_m",
             "iae_m_s",
             "abs_error_at_fixed_time_m",
+            "rise_time_s",
             "diverged_at_s",
             "steps",
             "tau_median_s",

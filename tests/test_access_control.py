@@ -1,0 +1,265 @@
+"""Access control: the whole live system under deploy/tls-acl (mutual TLS, user/password,
+default-deny ACL) on loopback, with test certificates made by the deploy script in tmp.
+
+While the formation runs: agent 2's credentials cannot inject a step for agent 1 (the edge never
+receives it, agent 1 never hears of it) nor read agent 1's results (agent 1 receives them at the
+same time), a wildcard subscription with agent 2's credentials sees only agent 2's own traffic,
+and clients without valid credentials cannot connect at all.
+"""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Final
+
+import pytest
+
+zenoh = pytest.importorskip("zenoh")
+
+from live_fleet import assert_converged, fleet_dir, wait_until  # noqa: E402
+
+from agent_client.daemon import eval_keys_to_wire, inputs_to_wire  # noqa: E402
+from agent_client.encrypted import EncryptedAgent  # noqa: E402
+from heform.supervisor import free_port, port_accepting  # noqa: E402
+from heform.zenoh_config import ZenohConfigError, ZenohOptions, open_session  # noqa: E402
+from protocol import keys as K  # noqa: E402
+from protocol import sim_messages as S  # noqa: E402
+from protocol.codec import decode, encode  # noqa: E402
+from protocol.control.scenario import paper_scenario  # noqa: E402
+from protocol.crypto.params import get_preset  # noqa: E402
+from protocol.crypto.rng import CryptoRng  # noqa: E402
+from protocol.messages import ErrorMessage, StepRequest, key_set_id  # noqa: E402
+from sim.runner import make_world  # noqa: E402
+
+TLS_ACL: Final[Path] = Path(__file__).resolve().parent.parent / "deploy" / "tls-acl"
+FLEET: Final[str] = "default"  # the example ACL names fleet "default"
+FORGED_SEQ: Final[int] = 4_242_424_242
+OWN_SEQ: Final[int] = 4_343_434_343
+needs_openssl = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl missing")
+
+
+@pytest.fixture
+def tls_dir(tmp_path: Path) -> Path:
+    """A copy of deploy/tls-acl with fresh certificates from its own script."""
+    d = tmp_path / "tls-acl"
+    shutil.copytree(TLS_ACL, d, ignore=shutil.ignore_patterns("certs"))
+    r = subprocess.run(["bash", str(d / "make-certs.sh")], capture_output=True, text=True,
+                       timeout=120)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    return d
+
+
+@dataclass
+class Tap:
+    """A session's subscriptions and everything they received (key, payload)."""
+
+    got: list[tuple[str, bytes]] = field(default_factory=list)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        with self.lock:
+            self.got.append((str(sample.key_expr), sample.payload.to_bytes()))
+
+    def keys(self) -> list[str]:
+        """Keys received so far."""
+        with self.lock:
+            return [k for k, _ in self.got]
+
+
+@contextmanager
+def _sessions(endpoint: str, tls: Path) -> Iterator[Callable[..., zenoh.Session]]:
+    """Open sessions with a given client config of the example; all closed on exit."""
+    opened: list[zenoh.Session] = []
+
+    def connect(config: Path | str, timeout_s: float = 10.0) -> zenoh.Session:
+        path = config if isinstance(config, Path) else tls / f"{config}.json5"
+        s = open_session(ZenohOptions(connect=(endpoint,), config_file=path), timeout_s=timeout_s)
+        opened.append(s)
+        return s
+
+    try:
+        yield connect
+    finally:
+        for s in opened:
+            s.close()
+
+
+def _forged_step(agent_id: int, seq: int) -> bytes:
+    """A well-formed step of ``agent_id`` (an outsider's key set: the edge would refuse it)."""
+    scenario = paper_scenario()
+    law = scenario.agent_law(agent_id)
+    agent = EncryptedAgent(law, get_preset("paper@N1"), rng=CryptoRng.from_seed(99))
+    inputs, _ = agent.prepare(make_world(scenario).measure()[agent_id])
+    ksid = key_set_id(eval_keys_to_wire(agent.eval_keys))
+    return encode(StepRequest(agent_id=agent_id, key_set_id=ksid, seq=seq,
+                              edges=inputs_to_wire(inputs)))  # fmt: skip
+
+
+def _variant(tls: Path, name: str, base: str, edit: Callable[[str], str]) -> Path:
+    """A client config derived from one of the example's (e.g. without its password)."""
+    path = tls / f"{name}.json5"
+    path.write_text(edit((tls / f"{base}.json5").read_text()))
+    return path
+
+
+@needs_openssl
+def test_acl_confines_each_agent_and_refuses_strangers(tls_dir: Path, tmp_path: Path) -> None:
+    port = free_port()
+    endpoint = f"tls/localhost:{port}"  # the router's certificate names localhost
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    with fleet_dir(run_dir) as f:
+        router = f.spawn("router", ["router", "--zenoh-config", "router.json5", "--listen",
+                                    f"tls/127.0.0.1:{port}"], cwd=tls_dir)  # fmt: skip
+        wait_until(lambda: port_accepting("127.0.0.1", port) or not router.alive(), 30, "router")
+        assert router.alive(), router.tail()
+        with _sessions(endpoint, tls_dir) as connect:
+            watch = connect("agent0")  # agents may watch the edge's token and the sim status
+            edge_seen = threading.Event()
+            sim_steps: list[int] = []
+            subs = [
+                watch.liveliness().declare_subscriber(
+                    K.edge_alive_pattern(FLEET),
+                    lambda s: edge_seen.set() if s.kind == zenoh.SampleKind.PUT else None,
+                    history=True,
+                ),
+                watch.declare_subscriber(
+                    S.status_key(FLEET),
+                    lambda s: sim_steps.append(S.decode_as(s.payload.to_bytes(), S.SimStatus).t),
+                ),
+            ]
+            own = [Tap() for _ in range(3)]  # each agent's credentials, its own results/acks
+            for i in range(3):
+                s = connect(f"agent{i}")
+                for ch in ("register_ack", "result", "error"):
+                    subs.append(s.declare_subscriber(K.agent_key(FLEET, i, ch), own[i]))
+            spy_edge = Tap()  # the edge's credentials see every step that reaches the edge
+            subs.append(connect("edge").declare_subscriber(K.step_pattern(FLEET), spy_edge))
+
+            def run(name: str, config: str, *argv: str) -> Any:
+                return f.spawn(name, [argv[0], "--zenoh-config", f"{config}.json5", "--connect",
+                                      endpoint, *argv[1:]], cwd=tls_dir)  # fmt: skip
+
+            edge = run("edge-1", "edge", "edge", "--metrics-out", str(f.dir / "edge-1.json"))
+            wait_until(lambda: edge_seen.is_set() or not edge.alive(), 60, "edge token")
+            assert edge.alive(), edge.tail()
+            agents = [
+                run(f"agent{i}", f"agent{i}", "agent", "--id", str(i), "--lockstep", "--seed",
+                    "0", "--rerun", "off", "--metrics-out", str(f.agent_metrics_path(i)))
+                for i in range(3)
+            ]  # fmt: skip
+            wait_until(
+                lambda: (
+                    all(any(k.endswith("register_ack") for k in t.keys()) for t in own)
+                    or any(not a.alive() for a in agents)
+                ),
+                60,
+                "agents registered",
+            )
+            assert all(a.alive() for a in agents), [a.tail() for a in agents]
+            sim = run("sim", "sim", "sim", "--lockstep", "--duration", "30", "--seed", "0",
+                      "--rerun", "off", "--state-out", str(f.dir / "sim_state.json"))  # fmt: skip
+            wait_until(lambda: len(sim_steps) > 20 or not sim.alive(), 60, "sim running")
+
+            # Agent 2's credentials: inject for agent 1, read agent 1, read everything.
+            mallory = connect("agent2")
+            steal = Tap()
+            wide = Tap()
+            subs += [
+                mallory.declare_subscriber(K.result_key(FLEET, 1), steal),
+                mallory.declare_subscriber(K.error_key(FLEET, 1), steal),
+                mallory.declare_subscriber(f"{K.PREFIX}/**", wide),
+                mallory.declare_subscriber(f"{S.SIM_PREFIX}/**", wide),
+            ]
+            forged = _forged_step(1, FORGED_SEQ)
+            mine = _forged_step(2, OWN_SEQ)  # on its own key: allowed (refused by the edge)
+            t0 = time.monotonic()
+            n1 = sum(1 for k in own[1].keys() if k.endswith("/result"))
+            while time.monotonic() - t0 < 10:
+                mallory.put(K.step_key(FLEET, 1), forged)
+                mallory.put(K.step_key(FLEET, 2), mine)
+                time.sleep(0.05)  # re-send while the routes settle; the outcome is checked below
+                with spy_edge.lock:
+                    through = [p for k, p in spy_edge.got if k.endswith("/2/step") and p == mine]
+                results_1 = sum(1 for k in own[1].keys() if k.endswith("/result")) - n1
+                if through and results_1 > 20:
+                    break
+            # Strangers: no TLS, no client certificate, no password, a wrong password,
+            # a certificate of another CA, and valid credentials of two different identities.
+            refused = {}
+            plain = tmp_path / "plain.json5"
+            plain.write_text('{mode: "client"}')
+            no_cert = _variant(tls_dir, "nocert", "agent0", lambda t: t.replace(
+                'connect_certificate: "certs/agent0.pem",', "").replace(
+                'connect_private_key: "certs/agent0-key.pem",', ""))  # fmt: skip
+            no_pwd = _variant(tls_dir, "nopwd", "agent0", lambda t: t.replace(
+                'auth: { usrpwd: { user: "agent0", password: "example-agent0-password" } },',
+                ""))  # fmt: skip
+            bad_pwd = _variant(
+                tls_dir, "badpwd", "agent0", lambda t: t.replace("example-agent0-password", "guess")
+            )
+            other_ca = tmp_path / "other-ca"
+            r = subprocess.run(["bash", str(tls_dir / "make-certs.sh"), str(other_ca)],
+                               capture_output=True, text=True, timeout=120)  # fmt: skip
+            assert r.returncode == 0, r.stderr
+            foreign = _variant(tls_dir, "foreign", "agent0", lambda t: t.replace(
+                '"certs/agent0.pem"', f'"{other_ca}/agent0.pem"').replace(
+                '"certs/agent0-key.pem"', f'"{other_ca}/agent0-key.pem"'))  # fmt: skip
+            for name, cfg, ep in (
+                ("plain tcp", plain, f"tcp/127.0.0.1:{port}"),
+                ("TLS without client certificate", no_cert, endpoint),
+                ("no user/password", no_pwd, endpoint),
+                ("wrong password", bad_pwd, endpoint),
+                ("certificate of another CA", foreign, endpoint),
+            ):
+                try:
+                    s = open_session(ZenohOptions(connect=(ep,), config_file=cfg), timeout_s=1.0)
+                except ZenohConfigError:
+                    refused[name] = True
+                else:
+                    s.close()
+                    refused[name] = False
+            # agent0's certificate with agent2's password: authenticated, but no ACL subject.
+            mixed = _variant(tls_dir, "mixed", "agent0", lambda t: t.replace(
+                'user: "agent0", password: "example-agent0-password"',
+                'user: "agent2", password: "example-agent2-password"'))  # fmt: skip
+            chimera = connect(mixed)
+            chimera_tap = Tap()
+            subs.append(chimera.declare_subscriber(f"{K.PREFIX}/**", chimera_tap))
+            for _ in range(20):
+                chimera.put(K.step_key(FLEET, 0), _forged_step(0, FORGED_SEQ + 1))
+                time.sleep(0.05)  # a few sends over a second: the denial is not a race
+            out = f.finish(timeout_s=240)
+            for sub in subs:
+                sub.undeclare()
+
+    forged_reached = [p for _, p in spy_edge.got if p == forged]
+    forged_seqs = [decode(p, ErrorMessage).seq for k, p in own[1].got if k.endswith("/error")]
+    foreign_keys = [
+        k for k in wide.keys()
+        if "/agent/0/" in k or "/agent/1/" in k or "/robot/0/" in k or "/robot/1/" in k
+    ]  # fmt: skip
+    print(
+        f"[reliability] ACL: forged steps reaching the edge {len(forged_reached)}, agent 1"
+        f" results seen by agent 1 {results_1} / by agent 2 {len(steal.got)}, agent 2's"
+        f" wildcard saw {len(wide.got)} messages ({len(foreign_keys)} of others), strangers"
+        f" refused {refused}, mixed identity received {len(chimera_tap.got)}"
+    )
+    assert through, "agent 2's own step did not reach the edge: the spy sees nothing"
+    assert forged_reached == [] and FORGED_SEQ not in forged_seqs
+    assert results_1 > 20 and steal.got == []
+    assert wide.got and foreign_keys == []
+    assert all(refused.values()), refused
+    assert chimera_tap.got == [] and not any(
+        p == _forged_step(0, FORGED_SEQ + 1) for _, p in spy_edge.got
+    )
+    assert not out["agents"][0]["edge_errors"] and not out["agents"][1]["edge_errors"]
+    assert out["missed_deadlines"] == 0
+    assert_converged(out)
