@@ -67,7 +67,7 @@ class Tap:
         with self.lock:
             self.got.append((str(sample.key_expr), sample.payload.to_bytes()))
 
-    def keys(self) -> list[str]:
+    def key_list(self) -> list[str]:
         """Keys received so far."""
         with self.lock:
             return [k for k, _ in self.got]
@@ -110,7 +110,10 @@ def _variant(tls: Path, name: str, base: str, edit: Callable[[str], str]) -> Pat
 
 
 @needs_openssl
-def test_acl_confines_each_agent_and_refuses_strangers(tls_dir: Path, tmp_path: Path) -> None:
+def test_acl_confines_each_agent_and_refuses_strangers(
+    tls_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tls_dir)  # the example's certificate paths are relative to its directory
     port = free_port()
     endpoint = f"tls/localhost:{port}"  # the router's certificate names localhost
     run_dir = tmp_path / "run"
@@ -157,7 +160,7 @@ def test_acl_confines_each_agent_and_refuses_strangers(tls_dir: Path, tmp_path: 
             ]  # fmt: skip
             wait_until(
                 lambda: (
-                    all(any(k.endswith("register_ack") for k in t.keys()) for t in own)
+                    all(any(k.endswith("register_ack") for k in t.key_list()) for t in own)
                     or any(not a.alive() for a in agents)
                 ),
                 60,
@@ -181,14 +184,14 @@ def test_acl_confines_each_agent_and_refuses_strangers(tls_dir: Path, tmp_path: 
             forged = _forged_step(1, FORGED_SEQ)
             mine = _forged_step(2, OWN_SEQ)  # on its own key: allowed (refused by the edge)
             t0 = time.monotonic()
-            n1 = sum(1 for k in own[1].keys() if k.endswith("/result"))
+            n1 = sum(1 for k in own[1].key_list() if k.endswith("/result"))
             while time.monotonic() - t0 < 10:
                 mallory.put(K.step_key(FLEET, 1), forged)
                 mallory.put(K.step_key(FLEET, 2), mine)
                 time.sleep(0.05)  # re-send while the routes settle; the outcome is checked below
                 with spy_edge.lock:
                     through = [p for k, p in spy_edge.got if k.endswith("/2/step") and p == mine]
-                results_1 = sum(1 for k in own[1].keys() if k.endswith("/result")) - n1
+                results_1 = sum(1 for k in own[1].key_list() if k.endswith("/result")) - n1
                 if through and results_1 > 20:
                     break
             # Strangers: no TLS, no client certificate, no password, a wrong password,
@@ -233,8 +236,9 @@ def test_acl_confines_each_agent_and_refuses_strangers(tls_dir: Path, tmp_path: 
             chimera = connect(mixed)
             chimera_tap = Tap()
             subs.append(chimera.declare_subscriber(f"{K.PREFIX}/**", chimera_tap))
+            chimera_step = _forged_step(0, FORGED_SEQ + 1)
             for _ in range(20):
-                chimera.put(K.step_key(FLEET, 0), _forged_step(0, FORGED_SEQ + 1))
+                chimera.put(K.step_key(FLEET, 0), chimera_step)
                 time.sleep(0.05)  # a few sends over a second: the denial is not a race
             out = f.finish(timeout_s=240)
             for sub in subs:
@@ -242,24 +246,28 @@ def test_acl_confines_each_agent_and_refuses_strangers(tls_dir: Path, tmp_path: 
 
     forged_reached = [p for _, p in spy_edge.got if p == forged]
     forged_seqs = [decode(p, ErrorMessage).seq for k, p in own[1].got if k.endswith("/error")]
+    # A session's own puts reach its own subscribers inside the process (no router involved).
+    received = [(k, p) for k, p in wide.got if p not in (forged, mine)]
     foreign_keys = [
-        k for k in wide.keys()
+        k for k, _ in received
         if "/agent/0/" in k or "/agent/1/" in k or "/robot/0/" in k or "/robot/1/" in k
     ]  # fmt: skip
+    chimera_got = [k for k, p in chimera_tap.got if p != chimera_step]
     print(
         f"[reliability] ACL: forged steps reaching the edge {len(forged_reached)}, agent 1"
         f" results seen by agent 1 {results_1} / by agent 2 {len(steal.got)}, agent 2's"
-        f" wildcard saw {len(wide.got)} messages ({len(foreign_keys)} of others), strangers"
-        f" refused {refused}, mixed identity received {len(chimera_tap.got)}"
+        f" wildcard saw {len(received)} messages ({len(foreign_keys)} of others), strangers"
+        f" refused {refused}, mixed identity received {len(chimera_got)}"
     )
     assert through, "agent 2's own step did not reach the edge: the spy sees nothing"
     assert forged_reached == [] and FORGED_SEQ not in forged_seqs
     assert results_1 > 20 and steal.got == []
-    assert wide.got and foreign_keys == []
+    # A wildcard subscription is not among agent 2's allowed key expressions: denied outright,
+    # while its own keys deliver (own[2], with the same credentials).
+    assert received == [] and foreign_keys == []
+    assert any(k.endswith("/2/result") for k in own[2].key_list())
     assert all(refused.values()), refused
-    assert chimera_tap.got == [] and not any(
-        p == _forged_step(0, FORGED_SEQ + 1) for _, p in spy_edge.got
-    )
+    assert chimera_got == [] and not any(p == chimera_step for _, p in spy_edge.got)
     assert not out["agents"][0]["edge_errors"] and not out["agents"][1]["edge_errors"]
     assert out["missed_deadlines"] == 0
     assert_converged(out)
