@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import math
 import os
+from functools import lru_cache
 from typing import Final
 
 import numpy as np
@@ -21,6 +22,17 @@ _KEY_BYTES: Final = 32
 _DOMAIN: Final = b"heform/rng/v1"
 
 
+@lru_cache(maxsize=16)
+def _gaussian_cdt(sigma: float, tail: float) -> tuple[int, npt.NDArray[np.float64]]:
+    """(B, cumulative probabilities of −B..B) of D_{Z,σ} cut at B = ⌈tail·σ⌉."""
+    bound = math.ceil(tail * sigma)
+    x = np.arange(-bound, bound + 1, dtype=np.float64)
+    rho = np.exp(-(x * x) / (2 * sigma * sigma))
+    cdf = np.cumsum(rho / rho.sum())
+    cdf[-1] = 1.0  # every 53-bit uniform in [0, 1) falls inside the table
+    return bound, cdf
+
+
 class CryptoRng:
     """A CSPRNG stream: AES-256-CTR over a secret 256-bit key.
 
@@ -29,7 +41,7 @@ class CryptoRng:
     True
     """
 
-    __slots__ = ("_encryptor", "_seeded")
+    __slots__ = ("_encryptor", "_seeded", "_zeros")
 
     def __init__(self, key: bytes | None = None, *, _seeded: bool = False) -> None:
         if key is None:
@@ -38,6 +50,7 @@ class CryptoRng:
             raise ValueError(f"CryptoRng key must be {_KEY_BYTES} bytes, got {len(key)}")
         self._encryptor = Cipher(algorithms.AES(key), modes.CTR(bytes(16))).encryptor()
         self._seeded = _seeded
+        self._zeros = b""
 
     @classmethod
     def from_seed(cls, seed: int | bytes | str) -> CryptoRng:
@@ -64,8 +77,11 @@ class CryptoRng:
         return CryptoRng(key, _seeded=self._seeded)
 
     def bytes(self, n: int) -> bytes:
-        """``n`` keystream bytes."""
-        return self._encryptor.update(bytes(n))
+        """``n`` keystream bytes (AES-CTR of zeros: the same stream however it is chunked)."""
+        if len(self._zeros) < n:
+            # Reusing one zero buffer saves allocating and clearing n bytes per call.
+            self._zeros = bytes(max(n, 2 * len(self._zeros)))
+        return self._encryptor.update(memoryview(self._zeros)[:n])
 
     def uint64(self, count: int) -> npt.NDArray[np.uint64]:
         """``count`` uniform 64-bit words."""
@@ -96,24 +112,17 @@ class CryptoRng:
     def discrete_gaussian(
         self, sigma: float, count: int, tail: float = 12.0
     ) -> npt.NDArray[np.int64]:
-        """``count`` samples of the discrete Gaussian D_{Z,σ} cut at ±⌈tail·σ⌉, by rejection.
+        """``count`` samples of the discrete Gaussian D_{Z,σ} cut at ±⌈tail·σ⌉.
 
-        Candidates are uniform integers in the cut range, accepted with probability
-        exp(-x²/2σ²) from a 53-bit uniform; the cut loses mass below 2^-100 for tail = 12.
+        Inversion of a cumulative table (CDT) with 53-bit uniforms: one keystream word per
+        sample, no rejection loop. The table's rounding and the cut move the distribution by
+        less than (2⌈tail·σ⌉+1)·2^-53 in statistical distance.
         """
         if sigma <= 0:
             raise ValueError(f"sigma must be positive, got {sigma}")
-        bound = math.ceil(tail * sigma)
-        out = np.empty(0, dtype=np.int64)
-        acceptance = sigma * math.sqrt(2 * math.pi) / (2 * bound + 1)
-        while out.size < count:
-            need = count - out.size
-            m = int(need / acceptance * 1.2) + 16
-            cand = self.uniform_symmetric(bound, m)
-            u = (self.uint64(m) >> np.uint64(11)).astype(np.float64) * 2.0**-53
-            keep = u < np.exp(-(cand.astype(np.float64) ** 2) / (2 * sigma * sigma))
-            out = np.concatenate([out, cand[keep]])
-        return out[:count]
+        bound, cdf = _gaussian_cdt(float(sigma), float(tail))
+        u = (self.uint64(count) >> np.uint64(11)).astype(np.float64) * 2.0**-53
+        return np.searchsorted(cdf, u, side="right").astype(np.int64) - bound
 
     def ternary(self, count: int) -> npt.NDArray[np.int64]:
         """``count`` samples uniform in {-1, 0, 1}."""
