@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -27,6 +28,8 @@ ROUTER_IP: Final[str] = f"{SUBNET}.1"
 PORT: Final[int] = 7447
 HOSTS: Final[tuple[str, ...]] = ("edge", "robot0", "robot1", "robot2", "world", "observer")
 LINK_DELAY_MS: Final[float] = 1.0  # per link, when the kernel has netem
+# Names this test gives its namespaces: hf<pid><role>.
+STALE_RE: Final[re.Pattern[str]] = re.compile(r"^hf(\d+)(r|ee|r[0-2]|wd|or)$")
 
 
 def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
@@ -49,9 +52,25 @@ def _netns_unavailable() -> str | None:
     return None
 
 
+def _sweep_stale() -> None:
+    """Delete namespaces of this test left by a run that was killed before its cleanup."""
+    listed = _ip("netns", "list", check=False).stdout.split()
+    for ns in listed:
+        m = STALE_RE.match(ns)
+        if m is None:
+            continue
+        try:
+            os.kill(int(m.group(1)), 0)
+        except ProcessLookupError:
+            _ip("netns", "del", ns, check=False)
+        except PermissionError:
+            pass  # that pid lives: maybe another run's
+
+
 @contextlib.contextmanager
 def namespaced_network() -> Iterator[tuple[dict[str, str], dict[str, str], bool]]:
     """Namespaces (role → name), addresses (role → IP) and whether links are delayed."""
+    _sweep_stale()
     tag = f"hf{os.getpid() % 100000}"
     router = f"{tag}r"
     names = {"router": router, **{h: f"{tag}{h[:1]}{h[-1]}" for h in HOSTS}}
@@ -183,7 +202,7 @@ def test_formation_across_namespaced_hosts(tmp_path: Path) -> None:
                     observer.wait(15)
     print(
         f"[reliability] multi-host: {len(names)} namespaces, peers at the router {sorted(peers)},"
-        f" link delay {'%g ms' % LINK_DELAY_MS if delayed else 'none (no netem)'},"
+        f" link delay {f'{LINK_DELAY_MS:g} ms' if delayed else 'none (no netem)'},"
         f" latency p50/p99 {out['latency_p50_ms']:.2f}/{out['latency_p99_ms']:.2f} ms,"
         f" run {wall:.1f} s, mu_hat {out['mu_hat_final']}"
     )
