@@ -22,7 +22,7 @@ import json
 import logging
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final, Literal
@@ -108,8 +108,13 @@ def _insert(config: zenoh.Config, key: str, value: Any) -> None:
         raise ZenohConfigError(f"zenoh config {key} = {value!r}: {exc}") from None
 
 
-def build_config(options: ZenohOptions, mode: Mode = "client") -> zenoh.Config:
-    """zenoh.Config from defaults, the file and the flags (in that order of precedence)."""
+def build_config(
+    options: ZenohOptions, mode: Mode = "client", defaults: Mapping[str, Any] | None = None
+) -> zenoh.Config:
+    """zenoh.Config from defaults, the file and the flags (in that order of precedence).
+
+    ``defaults`` are a program's own settings (key → value) for keys the file leaves unset.
+    """
     import zenoh
 
     if options.config_file is not None:
@@ -135,6 +140,9 @@ def build_config(options: ZenohOptions, mode: Mode = "client") -> zenoh.Config:
         _insert(config, "connect/endpoints", list(options.connect))
     elif effective == "client" and _is_unset(config, "connect/endpoints"):
         _insert(config, "connect/endpoints", [DEFAULT_ENDPOINT])
+    for key, value in (defaults or {}).items():
+        if _is_unset(config, key):
+            _insert(config, key, value)
     return config
 
 
@@ -150,6 +158,7 @@ def open_session(
     *,
     timeout_s: float = 10.0,
     stop: threading.Event | None = None,
+    defaults: Mapping[str, Any] | None = None,
 ) -> zenoh.Session:
     """Open a session, retrying for up to ``timeout_s`` while the router is not yet up."""
     import zenoh
@@ -157,7 +166,7 @@ def open_session(
     deadline = time.monotonic() + max(0.0, timeout_s)
     waiter = stop or threading.Event()
     while True:
-        config = build_config(options, mode)  # a Config is consumed by zenoh.open
+        config = build_config(options, mode, defaults)  # a Config is consumed by zenoh.open
         try:
             session = zenoh.open(config)
         except zenoh.ZError as exc:

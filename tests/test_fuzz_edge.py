@@ -32,6 +32,7 @@ from live_fleet import Fleet, assert_converged, baseline, fleet_dir  # noqa: E40
 
 from agent_client.daemon import eval_keys_to_wire, inputs_to_wire  # noqa: E402
 from agent_client.encrypted import EncryptedAgent  # noqa: E402
+from edge_server.limits import EDGE_RX_MAX_MESSAGE_BYTES  # noqa: E402
 from edge_server.replicas import peek_seq  # noqa: E402
 from protocol import keys as K  # noqa: E402
 from protocol.codec import decode, encode  # noqa: E402
@@ -57,14 +58,20 @@ SEED: Final[int] = 20261214
 # Messages in flight at once (each on its own key): keeps the edge busy, never overloaded.
 WINDOW: Final[int] = 64
 REPLY_TIMEOUT_S: Final[float] = 30.0
+# A message the edge must drop without a reply: no reply within this long.
+DROP_WAIT_S: Final[float] = 5.0
 FUZZ_TIMEOUT_S: Final[float] = 240.0
 # Registered fuzz agents (ids) whose sequence numbers the fuzz replays and reorders.
 REGISTERED: Final[tuple[int, ...]] = tuple(range(2000, 2016))
 # Unregistered ids: every other message names a fresh one (the edge must not keep state per id).
 FRESH_IDS: Final[range] = range(3000, 65000)
-# The edge may grow by this much over the fuzz (KiB): zenoh keeps a reassembly buffer of the
-# largest message (two of 64 MiB are sent) and ~0.35 KiB per agent id it has seen.
-RSS_GROWTH_BOUND_KIB: Final[int] = 96 * 1024
+# The edge may grow by this much over the fuzz (KiB): each of its (at most 2) malloc arenas may
+# keep zenoh's reassembly buffer of the largest message it held (<= 65 MiB, edge_server/limits),
+# plus ~0.3 KiB of zenoh key state per agent id seen (a few MiB here).
+RSS_GROWTH_BOUND_KIB: Final[int] = (2 * 65 + 32) * 1024
+# Over the second half (the same kinds of messages, no 64 MiB ones) it must stay almost flat:
+# nothing accumulates per message.
+RSS_SECOND_HALF_BOUND_KIB: Final[int] = 16 * 1024
 MiB: Final[int] = 1024 * 1024
 UNKNOWN: Final[frozenset[str]] = frozenset({"UNKNOWN_AGENT", "UNKNOWN_KEY_SET"})
 DECODE_CODES: Final[frozenset[str]] = frozenset(
@@ -89,8 +96,9 @@ class Msg:
     channel: str  # "step" or "register"
     agent: int  # the key's agent id (its reply comes on that agent's keys)
     payload: bytes | Callable[[], bytes | None]
-    expect: frozenset[str]  # error codes, "result" or "register_ack"
+    expect: frozenset[str]  # error codes, "result", "register_ack" or "dropped" (no reply)
     seq: int | None = None  # the seq a reply must carry, when known
+    timeout_s: float = REPLY_TIMEOUT_S
 
 
 @dataclass
@@ -436,6 +444,21 @@ class Generator:
             obj = self.valid_step(self.fresh(), seq=1)
             obj["edges"][0]["z"]["data"] = b"\x00" * (64 * MiB + 1)
             self.add_fresh("oversize", "step", pack(obj), frozenset({"OVERSIZE"}))
+        for _ in range(n):  # beyond the edge's transport limit: dropped before reassembly
+            obj = self.valid_step(self.fresh(), seq=1)
+            obj["edges"][0]["z"]["data"] = b"\x00" * (EDGE_RX_MAX_MESSAGE_BYTES + MiB)
+            self.msgs.append(
+                Msg(
+                    "beyond the transport limit",
+                    "step",
+                    obj["agent_id"],
+                    pack(obj),
+                    # On one host zenoh may hand it over in shared memory, unfragmented: the
+                    # transport limit does not apply, and the edge answers OVERSIZE.
+                    frozenset({"dropped", "OVERSIZE"}),
+                    timeout_s=DROP_WAIT_S,
+                )
+            )
 
     def invalid_keys(self, n: int) -> None:
         chunks = ["abc", "007", "70000", "-1", "1e3", "+5", "0x10", "99999999999"]
@@ -658,8 +681,9 @@ class Fuzzer:
     def _next_batch(self, now: float) -> list[Msg]:
         """Time out silent keys, then fill the window (lock held)."""
         for agent, (m, t) in list(self.in_flight.items()):
-            if now - t > REPLY_TIMEOUT_S:
-                self._done(agent, Outcome(m, None, None, "no reply"))
+            if now - t > m.timeout_s:
+                reply = "dropped" if "dropped" in m.expect else None
+                self._done(agent, Outcome(m, reply, None, "no reply"))
         batch: list[Msg] = []
         while self.ready and len(self.in_flight) < WINDOW:
             agent = self.ready.popleft()
@@ -739,7 +763,6 @@ def _capture(f: Fleet) -> tuple[dict[int, deque[bytes]], dict[int, bytes], list[
     return steps, registers, subs
 
 
-@pytest.mark.slow
 def test_fuzz_edge_while_three_agents_hold_their_formation(tmp_path: Path) -> None:
     base = baseline()
     t = _templates()
@@ -770,7 +793,11 @@ def test_fuzz_edge_while_three_agents_hold_their_formation(tmp_path: Path) -> No
         fuzz = Fuzzer(f.obs.session, plan)
         extra_rounds = [0]
 
+        rss_mid: list[int] = []
+
         def more() -> list[Msg]:
+            if not extra_rounds[0]:
+                rss_mid.append(edge.rss_kib())  # the planned messages are done
             extra_rounds[0] += 1
             gen.msgs = []
             gen.random_bytes(300)
@@ -825,7 +852,8 @@ def test_fuzz_edge_while_three_agents_hold_their_formation(tmp_path: Path) -> No
         f"[reliability] fuzz: {fuzz.sent + len(gen.drops)} messages in {fuzz_s:.1f} s"
         f" ({extra_rounds[0]} extra rounds; sim at step {sim_t_at_end} when the fuzz ended),"
         f" replies {dict(codes)}, dropped on bad keys {ignored}, categories {dict(by_category)},"
-        f" edge VmRSS {rss_before} -> {rss_after} KiB (peak {max(peak)}),"
+        f" edge VmRSS {rss_before} -> {rss_mid} -> {rss_after} KiB (peak {max(peak)};"
+        f" {base['edge_rss_kib']} after the unfuzzed run),"
         f" mu_hat {out['mu_hat_final']} vs {base['mu_hat_final']}"
     )
     assert fuzz.sent + len(gen.drops) >= MIN_MESSAGES
@@ -835,6 +863,8 @@ def test_fuzz_edge_while_three_agents_hold_their_formation(tmp_path: Path) -> No
     assert fuzz.anomalies == [], fuzz.anomalies[:20]
     assert ignored >= len(gen.drops)
     assert rss_after - rss_before < RSS_GROWTH_BOUND_KIB, (rss_before, rss_after)
+    if rss_mid and extra_rounds[0] >= 5:  # a second half long enough to tell
+        assert rss_after - rss_mid[0] < RSS_SECOND_HALF_BOUND_KIB, (rss_mid, rss_after)
     # The formation did not notice.
     assert out["steps"] == 300 and out["missed_deadlines"] == 0 and out["decrypt_errors"] == 0
     for label, mu in base["mu_hat_final"].items():

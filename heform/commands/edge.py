@@ -62,6 +62,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Open a client session, serve until SIGINT/SIGTERM, drain and exit 0."""
     from edge_server.daemon import EdgeConfig, run_edge
+    from edge_server.limits import EDGE_ZENOH_DEFAULTS, cap_malloc_arenas
     from heform.supervisor import install_stop_handlers, setup_logging
     from heform.zenoh_config import ZenohConfigError, ZenohOptions, open_session
     from protocol.wire import ProtocolError
@@ -90,7 +91,9 @@ def run(args: argparse.Namespace) -> int:
         metrics_out=args.metrics_out,
     )
     try:
-        session = open_session(ZenohOptions.from_args(args), "client", stop=stop)
+        cap_malloc_arenas()  # before zenoh's threads exist (edge_server/limits.py)
+        options = ZenohOptions.from_args(args)
+        session = open_session(options, "client", stop=stop, defaults=EDGE_ZENOH_DEFAULTS)
     except ZenohConfigError as exc:
         print(f"heform edge: error: {exc}", file=sys.stderr)
         return 1
