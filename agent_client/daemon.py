@@ -523,6 +523,11 @@ class AgentDaemon:
         self._seq = max(self._seq + 1, time.time_ns() // SEQ_CLOCK_NS_PER_SEQ)
 
     # -- one step ----------------------------------------------------------------------------
+    def fallback(self, t: int, received: float) -> StepOutcome:
+        """No command could be computed for step t: stand still (sim status "hold")."""
+        compute_ms = 1e3 * max(0.0, time.monotonic() - received)
+        return StepOutcome(t, np.zeros(2), "hold", None, compute_ms, missed=False)
+
     def step(self, t: int, m: AgentMeasurement, received: float) -> StepOutcome:
         """Encrypted round trip for measurement t received at ``received`` (perf_counter)."""
         cfg = self.config
