@@ -525,7 +525,7 @@ class AgentDaemon:
     # -- one step ----------------------------------------------------------------------------
     def fallback(self, t: int, received: float) -> StepOutcome:
         """No command could be computed for step t: stand still (sim status "hold")."""
-        compute_ms = 1e3 * max(0.0, time.monotonic() - received)
+        compute_ms = 1e3 * max(0.0, time.perf_counter() - received)
         return StepOutcome(t, np.zeros(2), "hold", None, compute_ms, missed=False)
 
     def step(self, t: int, m: AgentMeasurement, received: float) -> StepOutcome:
