@@ -26,6 +26,7 @@ from typing import Final
 
 from protocol.control.law import ControlGains
 from protocol.control.quantizers import PlaintextOverflowError, paper_plaintext_bound
+from protocol.crypto import noise
 from protocol.crypto.errors import NoiseBudgetError
 from protocol.crypto.params import ParamSet
 
@@ -149,13 +150,9 @@ class Encoding:
 def chain_noise_worst(params: ParamSet, multiplier_bounds: tuple[int, ...]) -> int:
     """|e| bound of a fresh Enc multiplied by Enc2's with the given plaintext bounds in turn.
 
-    One ×_C maps noise e to m·e + D(c)·e_O, |D(c)·e_O| <= rows·digit_max·error_max.
+    One ×_C maps noise e to m·e + D(c)·e_O (see protocol.crypto.noise.mult).
     """
-    e = params.error_max
-    digit_noise = params.rows * params.digit_max * params.error_max
-    for m in multiplier_bounds:
-        e = m * e + digit_noise
-    return e
+    return noise.chain(params, multiplier_bounds).worst
 
 
 def derive_paper_L(n: int, multiplier_bounds: tuple[int, ...] = DEFAULT_MULTIPLIERS) -> int:
