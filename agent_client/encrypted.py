@@ -127,7 +127,11 @@ class EncryptedAgent:
         self.pool: ZeroPool | None = None
         if pool_capacity > 0:
             self.pool = ZeroPool(
-                self.ctx, self._sk, capacity=pool_capacity, rng=self._rng.spawn("pool")
+                self.ctx,
+                self._sk,
+                capacity=pool_capacity,
+                rng=self._rng.spawn("pool"),
+                batch=self.enc2_per_step,
             )
         gains, enc = law.gains, self.encoding
         c1_bar, self._s_c1 = quantize_log(np.array([gains.c1]), enc.sp_gain)
@@ -155,6 +159,11 @@ class EncryptedAgent:
         return f"EncryptedAgent(agent={self.law.agent + 1}, params={self.params.name!r})"
 
     @property
+    def enc2_per_step(self) -> int:
+        """Enc2 ciphertexts one step makes: z̄ (2 components) and z̃̄ on every edge."""
+        return 3 * len(self.law.edges)
+
+    @property
     def agent(self) -> int:
         """0-based agent index."""
         return self.law.agent
@@ -170,6 +179,8 @@ class EncryptedAgent:
         """Quantize and encrypt this step's inputs; keep the scale factors private."""
         enc = self.encoding
         inputs: list[EdgeInput] = []
+        enc2_msgs: list[int] = []  # z̄_x, z̄_y, z̃̄ of every edge, in edge order
+        pending: list[tuple[str, Ciphertext, EstimatorInput | None]] = []
         private = StepPrivate()
         errors = self.law.distance_errors(measurement)
         for e in self.law.edges:
@@ -206,15 +217,8 @@ class EncryptedAgent:
                 scale_comp = self._s_c2[0] * s_z * s_zi[0] / enc.s_mu
                 expect_comp = [self._c2_bar * int(zc) * zi * mu_bar for zc in z_bar]
                 expect_xi = self._xi_int[e.edge] + self._gain_bar * y_bar
-            inputs.append(
-                EdgeInput(
-                    edge=e.label,
-                    z=self._enc2(z_bar),
-                    z_inv=self._enc2(zi),
-                    e=self.ctx.enc(self._sk, ei, self._rng),
-                    estimator=est_in,
-                )
-            )
+            enc2_msgs.extend([int(z_bar[0]), int(z_bar[1]), zi])
+            pending.append((e.label, self.ctx.enc(self._sk, ei, self._rng), est_in))
             private.edges.append(
                 _EdgePrivate(
                     edge=e.edge,
@@ -225,6 +229,20 @@ class EncryptedAgent:
                     expect_grad=[self._c1_bar * int(zc) * zi * ei for zc in z_bar],
                     expect_comp=expect_comp,
                     expect_xi=expect_xi,
+                )
+            )
+        # All Enc2 of the step in one call: with a pool their masks are one contiguous
+        # pooled block, handed out as views; on the wire each is still its own block.
+        both = self._enc2(enc2_msgs).data if pending else None
+        for k, (label, e_ct, est_in) in enumerate(pending):
+            assert both is not None
+            inputs.append(
+                EdgeInput(
+                    edge=label,
+                    z=Enc2Ciphertext(self.params, both[3 * k : 3 * k + 2]),
+                    z_inv=Enc2Ciphertext(self.params, both[3 * k + 2]),
+                    e=e_ct,
+                    estimator=est_in,
                 )
             )
         return inputs, private

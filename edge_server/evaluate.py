@@ -2,7 +2,11 @@
 
 It holds no key, no scale factor and no plaintext, and keeps nothing between calls: the
 agent's evaluation keys and this step's ciphertexts go in, result ciphertexts come out.
-Products of all edges of the agent are batched into one ×_C call per stage.
+
+Cost is dominated by reading the agent's per-step Enc2 matrices (at N=120 on the paper's
+modulus each is 3025 × 121 entries), so each is read exactly once: z̃_k multiplies ē_k and
+μ̄_k together, and each component of z_k multiplies both products. The evaluation keys live
+for the session, so their packed ×_C form is built once and cached on them.
 """
 
 from __future__ import annotations
@@ -20,67 +24,53 @@ def _stack(ctx: Context, cts: Sequence[Ciphertext]) -> Ciphertext:
     return Ciphertext(ctx.params, np.stack([c.data for c in cts]))
 
 
-def _stack2(ctx: Context, cts: Sequence[Enc2Ciphertext]) -> Enc2Ciphertext:
-    return Enc2Ciphertext(ctx.params, np.stack([c.data for c in cts]))
-
-
-def _pair(ctx: Context, c: Ciphertext) -> Ciphertext:
-    """Repeat a batch of ciphertexts (E,) → (E, 2): one copy per component of z."""
-    d = c.data[:, None]
-    return Ciphertext(ctx.params, np.ascontiguousarray(np.repeat(d, 2, axis=1)))
-
-
 def mult_shared(ctx: Context, m: Enc2Ciphertext, c: Ciphertext) -> Ciphertext:
-    """×_C of one Enc2 multiplier (message shape ()) with every ciphertext of a batch.
-
-    The multiplier is an evaluation key that lives for the whole session, so its packed form
-    is built once (cached on the ciphertext) and reused for every row and every step.
-    """
-    if m.shape != ():
-        raise CiphertextShapeError(f"shared multiplier must encrypt one integer, got {m.shape}")
-    lead = c.shape
-    flat = c.data.reshape((-1, *c.data.shape[len(lead) :]))
-    out = [ctx.mult(m, Ciphertext(ctx.params, row)).data for row in flat]
-    return Ciphertext(ctx.params, np.stack(out).reshape((*lead, *out[0].shape)))
+    """×_C of one Enc2 multiplier (message shape ()) with every ciphertext of a batch."""
+    return ctx.mult_shared(m, c)
 
 
-def _chain(
-    ctx: Context,
-    inner: Ciphertext,
-    z_inv: Enc2Ciphertext,
-    z: Enc2Ciphertext,
-    gain: Enc2Ciphertext,
-) -> Ciphertext:
-    """gain ×_C (z ×_C (z̃ ×_C inner)) for a batch of edges; result shape (E, 2)."""
-    t = ctx.mult(z_inv, inner)  # (E,)
-    t = ctx.mult(z, _pair(ctx, t))  # (E, 2)
-    return mult_shared(ctx, gain, t)
+def _check_shapes(e: EdgeInput) -> None:
+    """Every operand has the message shape its place in the dataflow requires."""
+    want = {"z": (e.z.shape, (2,)), "z_inv": (e.z_inv.shape, ()), "e": (e.e.shape, ())}
+    if e.estimator is not None:
+        for name in ("y", "mu", "xi"):
+            want[name] = (getattr(e.estimator, name).shape, ())
+    for name, (got, need) in want.items():
+        if got != need:
+            raise CiphertextShapeError(
+                f"edge {e.edge}: {name} must have message shape {need}, got {got}"
+            )
+
+
+def _edge_products(ctx: Context, e: EdgeInput) -> Ciphertext:
+    """z̄ ×_C (z̃̄ ×_C [ē, μ̄]): shape (P, 2) with P = 2 on an estimating edge, else 1."""
+    inner = [e.e] if e.estimator is None else [e.e, e.estimator.mu]
+    t = ctx.mult_shared(e.z_inv, _stack(ctx, inner))  # (P,)
+    parts = [ctx.mult_shared(Enc2Ciphertext(ctx.params, e.z.data[c]), t).data for c in (0, 1)]
+    return Ciphertext(ctx.params, np.stack(parts, axis=1))
 
 
 def evaluate_step(ctx: Context, keys: EvalKeys, edges: Sequence[EdgeInput]) -> list[EdgeOutput]:
     """Every edge's gradient term, and on estimating edges compensation and ξ̄̄(t+1)."""
     if not edges:
         return []
-    grad = _chain(
-        ctx,
-        _stack(ctx, [e.e for e in edges]),
-        _stack2(ctx, [e.z_inv for e in edges]),
-        _stack2(ctx, [e.z for e in edges]),
-        keys.c1,
+    for e in edges:
+        _check_shapes(e)
+    for k in (keys.c1, keys.c2, keys.one, keys.gain):
+        ctx.prepare_multiplier(k)
+    products = [_edge_products(ctx, e) for e in edges]
+    grad = ctx.mult_shared(
+        keys.c1, _stack(ctx, [Ciphertext(ctx.params, p.data[0]) for p in products])
     )
     est_idx = [i for i, e in enumerate(edges) if e.estimator is not None]
     comp = xi_next = Ciphertext(ctx.params, grad.data[:0])  # replaced when any edge estimates
     if est_idx:
         ests = [edges[i].estimator for i in est_idx]
-        comp = _chain(
-            ctx,
-            _stack(ctx, [s.mu for s in ests if s is not None]),
-            _stack2(ctx, [edges[i].z_inv for i in est_idx]),
-            _stack2(ctx, [edges[i].z for i in est_idx]),
-            keys.c2,
+        comp = ctx.mult_shared(
+            keys.c2, _stack(ctx, [Ciphertext(ctx.params, products[i].data[1]) for i in est_idx])
         )
-        carried = mult_shared(ctx, keys.one, _stack(ctx, [s.xi for s in ests if s is not None]))
-        update = mult_shared(ctx, keys.gain, _stack(ctx, [s.y for s in ests if s is not None]))
+        carried = ctx.mult_shared(keys.one, _stack(ctx, [s.xi for s in ests if s is not None]))
+        update = ctx.mult_shared(keys.gain, _stack(ctx, [s.y for s in ests if s is not None]))
         xi_next = ctx.add(carried, update)
     out: list[EdgeOutput] = []
     for i, e in enumerate(edges):

@@ -265,7 +265,7 @@ class CiphertextBlock(WireModel):
             )
         if info.context and info.context.get("check_entries"):
             try:
-                ctx.ring.from_bytes(self.data, entries)
+                ctx.ring.from_bytes(self.data, entries, compact=True)
             except ModulusRangeError as exc:
                 raise _custom("out_of_range", str(exc)) from None
         return self
@@ -333,7 +333,8 @@ def ciphertext_from_block(
     if len(block.data) != want:
         raise ProtocolError(ErrorCode.BAD_SHAPE, f"block needs {want} bytes, got {len(block.data)}")
     try:
-        data = ctx.ring.from_bytes(block.data, entries)
+        # Enc2 matrices stay in their storage form, a validated view of the received bytes.
+        data = ctx.ring.from_bytes(block.data, entries, compact=block.kind == "enc2")
     except ModulusRangeError as exc:
         raise ProtocolError(ErrorCode.OUT_OF_RANGE, str(exc)) from None
     if block.kind == "enc2":

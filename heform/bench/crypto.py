@@ -8,8 +8,9 @@ q = 10^24 at N = 10, 10^25 from N = 30; base 10, uniform secret) and the power-o
 * ``enc2``: fresh Enc2 (draws O = l·(N+1) encryptions of zero); ``enc2_pooled``: Enc2 with O
   from a :class:`~protocol.crypto.pool.ZeroPool` filled beforehand; ``add_mR``: adding m·R to
   a block O alone (what a pooled Enc2 should cost);
-* ``mult``: ×_C on an Enc2 ciphertext already used once (its packed form is cached);
-  ``mult_cold``: ×_C on an Enc2 ciphertext seen for the first time (as at the edge).
+* ``mult``: ×_C on a prepared Enc2 ciphertext (an evaluation key: its packed form is built
+  once by ``Context.prepare_multiplier`` and cached); ``mult_cold``: ×_C on an Enc2
+  ciphertext used once, read in one pass (the agent's per-step Enc2 at the edge).
 
 Beside each, in the same run, the same equations on Python ints
 (:class:`protocol.crypto.reference.Reference`, randomness from :mod:`secrets`), and eclib's
@@ -334,7 +335,7 @@ def _bench_family_n(
     ours("enc2", lambda: ctx.enc2(sk, M1, rng))
     mat = ctx.enc2(sk, M1, rng)
     c2 = ctx.enc(sk, M2, rng)
-    prod = ctx.mult(mat, c2)  # also packs mat once
+    prod = ctx.mult(ctx.prepare_multiplier(mat), c2)  # packs mat once
     ok_prod = int(ctx.dec(sk, prod)) == M1 * M2 and ref.dec(sk_ref, ints(prod)) == M1 * M2
     agrees["enc2"] = agrees["mult"] = agrees["mult_cold"] = ok_prod
     ours("mult", lambda: ctx.mult(mat, c2))

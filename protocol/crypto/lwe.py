@@ -32,7 +32,7 @@ from protocol.crypto.errors import (
     PlaintextRangeError,
 )
 from protocol.crypto.params import ParamSet, get_preset
-from protocol.crypto.ring import Elems, LimbRing, Ring, make_ring
+from protocol.crypto.ring import Elems, Ring, make_ring
 from protocol.crypto.rng import CryptoRng
 
 if TYPE_CHECKING:
@@ -91,17 +91,13 @@ class Enc2Ciphertext:
     @property
     def shape(self) -> tuple[int, ...]:
         """Message shape (the leading axes)."""
-        extra = 1 if self.data.dtype == np.int64 else 0
+        # limb arrays (int64, or uint16 storage) carry a trailing limb axis; uint64 does not
+        extra = 0 if self.data.dtype == np.uint64 else 1
         return tuple(self.data.shape[: len(self.data.shape) - extra - 2])
 
     @cached_property
-    def float_view(self) -> npt.NDArray[np.float64]:
-        """Limbs as float64, cached: ×_C runs through BLAS on it."""
-        return self.data.astype(np.float64)
-
-    @cached_property
     def _forms(self) -> dict[tuple[str, int], object]:
-        """Per-ring ×_C forms of the matrix (Ring.pack_matrix), built on first use."""
+        """Per-ring packed ×_C forms (Context.prepare_multiplier), built on request."""
         return {}
 
 
@@ -215,7 +211,7 @@ class Context:
             return rng.uniform_symmetric(int(self.params.error_bound or 0), count)
         return rng.discrete_gaussian(float(self.params.sigma or 1), count)
 
-    def _enc_raw(self, sk: SecretKey, m: I64, rng: CryptoRng) -> Elems:
+    def _enc_raw(self, sk: SecretKey, m: I64, rng: CryptoRng, compact: bool = False) -> Elems:
         # The ring draws A first, then asks for the errors: the keystream order of Enc.
         return self.ring.enc_rows(
             m.shape,
@@ -225,6 +221,7 @@ class Context:
             self.params.L,
             lambda count: self._errors(count, rng),
             rng,
+            compact=compact,
         )
 
     def enc(self, sk: SecretKey, m: object, rng: CryptoRng | None = None) -> Ciphertext:
@@ -233,9 +230,13 @@ class Context:
         return Ciphertext(self.params, self._enc_raw(sk, msg, rng or CryptoRng()))
 
     def enc_zero_block(self, sk: SecretKey, count: int, rng: CryptoRng) -> Elems:
-        """O: ``count`` stacked encryptions of zero, shape (count, l·(N+1), N+1)."""
+        """O: ``count`` stacked encryptions of zero, shape (count, l·(N+1), N+1).
+
+        Returned in the ring's storage form for matrices (:meth:`Ring.compact`), as Enc2
+        ciphertexts hold them.
+        """
         zeros = np.zeros((count, self.params.rows), dtype=np.int64)
-        return self._enc_raw(sk, zeros, rng)
+        return self._enc_raw(sk, zeros, rng, compact=True)
 
     def phase(self, sk: SecretKey, c: Ciphertext) -> Elems:
         """(c·s) mod q = b + A·sk."""
@@ -290,7 +291,7 @@ class Context:
         shape = msg.shape
         count = int(np.prod(shape, dtype=np.int64))
         if pool is not None:
-            o = pool.take(count)
+            o = self.ring.compact(pool.take(count))
         else:
             o = self.enc_zero_block(sk, count, rng or CryptoRng())
         o = o.reshape((count, self.params.rows, self.n1, *o.shape[3:]))
@@ -313,6 +314,7 @@ class Context:
             writeable=True,
         )
         m_col = np.asarray(m, dtype=np.int64)[:, None, None]
+        # (storage limbs are canonical, so the canonical result fits them back exactly)
         nz[...] = self.ring.muladd_small(nz, self._gadget_b, m_col)
         return o
 
@@ -326,29 +328,69 @@ class Context:
         return np.ascontiguousarray(d).reshape((*d.shape[:-2], self.params.rows))
 
     def mult(self, m1: Enc2Ciphertext, c2: Ciphertext) -> Ciphertext:
-        """×_C: D(c2)·Enc2(m1) mod q, decrypting to m1·m2 while |m1·m2| < p/2."""
+        """×_C: D(c2)·Enc2(m1) mod q, decrypting to m1·m2 while |m1·m2| < p/2.
+
+        Element-wise over matching message shapes. A matrix prepared with
+        :meth:`prepare_multiplier` runs on its packed form; any other is read once.
+        """
         self._check_ct2(m1)
         self._check_ct(c2)
         if m1.shape != c2.shape:
             raise CiphertextShapeError(
                 f"×_C needs matching message shapes, got Enc2 {m1.shape} and Enc {c2.shape}"
             )
-        packed = self._packed(m1)
+        packed = m1._forms.get(self._tag)
         if packed is not None:
-            balanced = self.params.digits == "balanced"
-            out = self.ring.mult_packed(c2.data, self.params.base, self.l, balanced, packed)
-            return Ciphertext(self.params, out)
-        d = self.digits(c2)
-        mat = m1.float_view if isinstance(self.ring, LimbRing) else m1.data
-        return Ciphertext(self.params, self.ring.combine(d, mat))
+            return Ciphertext(self.params, self._mult_packed(c2.data, packed))
+        lead = m1.shape
+        mats = m1.data.reshape((-1, *m1.data.shape[len(lead) :]))
+        cts = c2.data.reshape((-1, 1, *c2.data.shape[len(lead) :]))
+        out = np.empty((len(mats), *c2.data.shape[len(lead) :]), dtype=c2.data.dtype)
+        for i in range(len(mats)):
+            out[i] = self._mult_cold(cts[i], mats[i])[0]
+        return Ciphertext(self.params, out.reshape(c2.data.shape))
 
-    def _packed(self, m1: Enc2Ciphertext) -> object | None:
-        """The ring's ×_C form of an Enc2 matrix (None: use the plain one), cached on it."""
-        tag = (type(self.ring).__name__, self.ring.q)
+    def mult_shared(self, m1: Enc2Ciphertext, c2: Ciphertext) -> Ciphertext:
+        """×_C of one Enc2 multiplier (message shape ()) with every ciphertext of c2.
+
+        The matrix is read once for the whole batch, so an Enc2 that several products share
+        (z̃ for both ē and μ̄) costs little more than one product.
+        """
+        self._check_ct2(m1)
+        self._check_ct(c2)
+        if m1.shape != ():
+            raise CiphertextShapeError(
+                f"a shared multiplier must encrypt one integer, got message shape {m1.shape}"
+            )
+        packed = m1._forms.get(self._tag)
+        if packed is not None:
+            return Ciphertext(self.params, self._mult_packed(c2.data, packed))
+        return Ciphertext(self.params, self._mult_cold(c2.data, m1.data))
+
+    def prepare_multiplier(self, m1: Enc2Ciphertext) -> Enc2Ciphertext:
+        """Build (once) and cache the packed ×_C form of a long-lived Enc2 (evaluation keys).
+
+        Returns m1 itself. Where the ring has no packed form, products stay one-pass.
+        """
+        self._check_ct2(m1)
         forms = m1._forms
-        if tag not in forms:
-            forms[tag] = self.ring.pack_matrix(m1.data, self.params.digit_max, self.l)
-        return forms[tag]
+        if self._tag not in forms:
+            packed = self.ring.pack_matrix(m1.data, self.params.digit_max, self.l)
+            if packed is not None:
+                forms[self._tag] = packed
+        return m1
+
+    @cached_property
+    def _tag(self) -> tuple[str, int]:
+        return (type(self.ring).__name__, self.ring.q)
+
+    def _mult_packed(self, c: Elems, packed: object) -> Elems:
+        balanced = self.params.digits == "balanced"
+        return self.ring.mult_packed(c, self.params.base, self.l, balanced, packed)
+
+    def _mult_cold(self, c: Elems, m: Elems) -> Elems:
+        balanced = self.params.digits == "balanced"
+        return self.ring.mult_cold(c, self.params.base, self.l, balanced, m)
 
     # -- serialisation helpers -----------------------------------------------------------
     def ciphertext_from_ints(self, values: object) -> Ciphertext:

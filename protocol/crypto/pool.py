@@ -39,12 +39,14 @@ class ZeroPool:
     ) -> None:
         self.ctx = ctx
         self._sk = sk
-        self.capacity = capacity
+        self._batch = max(1, batch)
+        # Whole batches only: a take of ``batch`` blocks is then one contiguous slice.
+        self.capacity = -(-max(capacity, 1) // self._batch) * self._batch
         self._rng = rng or CryptoRng()
         # The filler thread owns _rng; on-the-spot misses draw from their own stream.
         self._miss_rng = self._rng.spawn("miss")
-        self._batch = max(1, batch)
-        self._items: deque[Elems] = deque()
+        # (block array, index): consecutive indices of one array can leave as a view
+        self._items: deque[tuple[Elems, int]] = deque()
         self._cond = threading.Condition()
         self._stop = threading.Event()
         self.misses = 0
@@ -61,14 +63,14 @@ class ZeroPool:
     def _fill(self) -> None:
         while not self._stop.is_set():
             with self._cond:
-                while len(self._items) >= self.capacity and not self._stop.is_set():
+                while len(self._items) + self._batch > self.capacity and not self._stop.is_set():
                     self._cond.wait(0.5)
-                want = min(self._batch, self.capacity - len(self._items))
             if self._stop.is_set():
                 return
+            want = self._batch
             block = self.ctx.enc_zero_block(self._sk, want, self._rng)
             with self._cond:
-                self._items.extend(block[i] for i in range(want))
+                self._items.extend((block, i) for i in range(want))
                 self._cond.notify_all()
 
     def __len__(self) -> int:
@@ -86,14 +88,18 @@ class ZeroPool:
             # np.stack refuses an empty list; an empty message still needs a well-shaped O.
             ps = self.ctx.params
             return self.ctx.ring.zeros((0, ps.rows, ps.n + 1))
-        out: list[Elems] = []
+        got: list[tuple[Elems, int]] = []
         with self._cond:
-            while self._items and len(out) < count:
-                out.append(self._items.popleft())
+            while self._items and len(got) < count:
+                got.append(self._items.popleft())
             self._cond.notify_all()
-        missing = count - len(out)
-        if count == 1 and not missing:
-            return out[0][None]  # the popped block is ours alone: a view, no 17 MB copy
+        missing = count - len(got)
+        if not missing:
+            base, first = got[0]
+            if all(b is base and i == first + k for k, (b, i) in enumerate(got)):
+                # The popped blocks are ours alone and adjacent: a view, no copy of megabytes.
+                return base[first : first + count]
+        out = [b[i] for b, i in got]
         if missing:
             self.misses += missing
             fresh = self.ctx.enc_zero_block(self._sk, missing, self._miss_rng)

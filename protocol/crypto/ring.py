@@ -159,8 +159,12 @@ class Ring(ABC):
     def to_bytes(self, x: Elems) -> bytes: ...
 
     @abstractmethod
-    def from_bytes(self, data: bytes, shape: tuple[int, ...]) -> Elems:
-        """Parse little-endian entries of ``width`` bytes, refusing any entry >= q."""
+    def from_bytes(self, data: bytes, shape: tuple[int, ...], compact: bool = False) -> Elems:
+        """Parse little-endian entries of ``width`` bytes, refusing any entry >= q.
+
+        ``compact``: return the storage form of :meth:`compact` as a read-only view of
+        ``data`` where the ring can (Enc2 matrices: validated, never copied).
+        """
 
     @abstractmethod
     def check(self, x: Elems) -> None:
@@ -189,6 +193,7 @@ class Ring(ABC):
         lscale: int,
         errors: ErrorSampler,
         rng: CryptoRng,
+        compact: bool = False,
     ) -> Elems:
         """Rows [b, A] with b = (−A·sk + L·m + e) mod q for each entry of ``m`` (shape)."""
         count = math.prod(shape)
@@ -198,7 +203,8 @@ class Ring(ABC):
         lm = self.mul_small(self.from_signed(np.asarray(m, dtype=np.int64)), lscale)
         b = self.sub(self.add(lm, self.from_signed(e)), ask)
         axis = -2 if self.extra_dims else -1
-        return np.concatenate([np.expand_dims(b, axis), a], axis=axis)
+        rows = np.concatenate([np.expand_dims(b, axis), a], axis=axis)
+        return self.compact(rows) if compact else rows
 
     def phase(self, c: Elems, plan: object) -> Elems:
         """(c·s) mod q = b + A·sk for rows c = [b, A] (logical shape (..., N+1))."""
@@ -211,6 +217,21 @@ class Ring(ABC):
     def phase_round(self, c: Elems, plan: object, lscale: int, p: int) -> tuple[I64, I64]:
         """``round_div(phase(c))``: Dec and the exact noise in one pass."""
         return self.round_div(self.phase(c, plan), lscale, p)
+
+    def compact(self, x: Elems) -> Elems:
+        """The storage form of a large, read-mostly element array (Enc2 matrices): x itself."""
+        return x
+
+    def mult_cold(self, c: Elems, base: int, count: int, balanced: bool, m: Elems) -> Elems:
+        """×_C of every ciphertext of c (..., C) with one Enc2 matrix m (R, C), in one pass.
+
+        For matrices used once (the agent's per-step Enc2): no packed form is built.
+        """
+        lead = self.shape(c)[:-1]
+        d = self.digits(c, base, count, balanced)  # (..., C, l)
+        flat = np.swapaxes(d, -1, -2).reshape((-1, d.shape[-1] * d.shape[-2]))
+        out = self.combine(flat, m)
+        return out.reshape((*lead, *out.shape[1:]))
 
     def pack_matrix(self, m: Elems, digit_max: int, n_digits: int) -> object | None:
         """A ×_C-ready form of an Enc2 matrix (..., R, C) for |digits| <= digit_max, or None."""
@@ -291,6 +312,7 @@ class U64Ring(Ring):
         lscale: int,
         errors: ErrorSampler,
         rng: CryptoRng,
+        compact: bool = False,
     ) -> Elems:
         count = math.prod(shape)
         a = self.uniform((count, n), rng)
@@ -352,11 +374,13 @@ class U64Ring(Ring):
     def to_bytes(self, x: Elems) -> bytes:
         return np.ascontiguousarray(x, dtype="<u8").tobytes()
 
-    def from_bytes(self, data: bytes, shape: tuple[int, ...]) -> Elems:
+    def from_bytes(self, data: bytes, shape: tuple[int, ...], compact: bool = False) -> Elems:
         n = math.prod(shape)
         if len(data) != 8 * n:
             raise ModulusRangeError(f"expected {8 * n} bytes for shape {shape}, got {len(data)}")
-        x = np.frombuffer(data, dtype="<u8").astype(np.uint64).reshape(shape)
+        x = np.frombuffer(data, dtype="<u8").reshape(shape)
+        if not compact:
+            x = x.astype(np.uint64)
         if self.k < 64:
             bad = x >= np.uint64(self.q)
             if bad.any():
@@ -729,11 +753,13 @@ class LimbRing(Ring):
         lscale: int,
         errors: ErrorSampler,
         rng: CryptoRng,
+        compact: bool = False,
     ) -> Elems:
         assert isinstance(plan, _LimbKey)
         K = self.K
         count = math.prod(shape)
-        out = np.empty((count, n + 1, K), dtype=np.int64)
+        # Enc2 masks are written straight into their uint16 storage form (no int64 copy).
+        out = np.empty((count, n + 1, K), dtype=np.uint16 if compact else np.int64)
         use32 = plan.s32 is not None
         if self.pow2:
             p = self._stream_rows(count, n, plan, rng, out)
@@ -772,7 +798,9 @@ class LimbRing(Ring):
         out[:, 0, :] = self._reduce(zi, max(bits, emax.bit_length()) + 1)
         return out.reshape((*shape, n + 1, K))
 
-    def _stream_rows(self, count: int, n: int, plan: _LimbKey, rng: CryptoRng, out: I64) -> F64:
+    def _stream_rows(
+        self, count: int, n: int, plan: _LimbKey, rng: CryptoRng, out: npt.NDArray
+    ) -> F64:
         """Power-of-two q: draw A block by block into out[:, 1:, :] and multiply by the key.
 
         Every K-limb vector is a candidate that is kept, so the keystream is read in order
@@ -966,6 +994,62 @@ class LimbRing(Ring):
         z = prod[..., 0, :].reshape((*lead, c, k)).astype(np.int64)
         return self._reduce(z, bits)
 
+    def compact(self, x: Elems) -> U16:
+        """Canonical limbs as uint16: a quarter of the memory, and the wire's own layout."""
+        return x if x.dtype == np.uint16 else x.astype(np.uint16)
+
+    def mult_cold(self, c: Elems, base: int, count: int, balanced: bool, m: Elems) -> Elems:
+        rows, cols, K = m.shape[-3:]
+        lead = c.shape[:-2]
+        d = self.digits(c, base, count, balanced)  # (..., C, l)
+        flat = np.swapaxes(d, -1, -2).reshape(-1, rows)  # digit-major: the row order of R
+        n_ct = flat.shape[0]
+        dmax = max(int(flat.max()), -int(flat.min())) if flat.size else 0
+        u = np.ascontiguousarray(m if m.dtype == np.uint16 else m.astype(np.uint16))
+        # Two limbs per float halve the conversions, while Σ d·word still fits int64.
+        if K % 2 == 0 and rows * dmax * _WORD_MASK < 1 << 62:
+            width, vmax = K // 2, _WORD_MASK
+            src = u.view(np.uint32).reshape(rows, cols * width)
+        else:
+            width, vmax = K, LIMB_MASK
+            src = u.reshape(rows, cols * K)
+            if rows * dmax * vmax >= 1 << 62:
+                raise ParameterError(f"×_C with digits up to {dmax} over {rows} rows overflows")
+        # Digit pieces of b bits (top one signed) keep every partial sum below 2^53.
+        b = 1
+        while rows * (1 << (b + 1)) * vmax < _EXACT:
+            b += 1
+        n_pieces = 1
+        while dmax >> (b * n_pieces):
+            n_pieces += 1
+        x = np.empty((n_ct, n_pieces, rows), dtype=np.float64)
+        for i in range(n_pieces - 1):
+            x[:, i, :] = (flat >> (b * i)) & ((1 << b) - 1)
+        x[:, -1, :] = flat >> (b * (n_pieces - 1))
+        xs = x.reshape(n_ct * n_pieces, rows)
+        # The matrix is read once, converted to float64 a cache-sized row block at a time.
+        span = cols * width
+        block = max(1, _MATMUL_BLOCK // max(1, span))
+        acc = np.zeros((n_ct * n_pieces, span), dtype=np.float64)
+        tmp = np.empty_like(acc)
+        buf = np.empty((min(block, rows), span), dtype=np.float64)
+        for s in range(0, rows, block):
+            e = min(rows, s + block)
+            f = buf[: e - s]
+            np.copyto(f, src[s:e], casting="unsafe")
+            np.matmul(xs[:, s:e], f, out=tmp)
+            acc += tmp
+        ri = acc.astype(np.int64).reshape(n_ct, n_pieces, span)
+        w = ri[:, 0, :]
+        for i in range(1, n_pieces):
+            w += ri[:, i, :] << (b * i)
+        bits = (rows * max(dmax, 1) * vmax).bit_length() + 1
+        if width == K // 2 and K % 2 == 0 and vmax == _WORD_MASK:
+            out = self._from_words32(w.reshape(n_ct, cols, width), bits)
+        else:
+            out = self._reduce(w.reshape(n_ct, cols, K), bits)
+        return out.reshape((*lead, cols, K))
+
     def pack_matrix(self, m: Elems, digit_max: int, n_digits: int) -> _Packed | None:
         rows, cols, K = m.shape[-3:]
         # Σ_r d_r·word < R·digit_max·2^32 must fit int64 once the digit pieces are recombined.
@@ -1113,7 +1197,7 @@ class LimbRing(Ring):
     def to_bytes(self, x: Elems) -> bytes:
         return np.ascontiguousarray(x, dtype="<u2").tobytes()
 
-    def from_bytes(self, data: bytes, shape: tuple[int, ...]) -> Elems:
+    def from_bytes(self, data: bytes, shape: tuple[int, ...], compact: bool = False) -> Elems:
         n = math.prod(shape)
         if len(data) != self.width * n:
             raise ModulusRangeError(
@@ -1130,11 +1214,19 @@ class LimbRing(Ring):
             idx = int(np.flatnonzero(bad)[0])
             value = self.to_ints(u[idx : idx + 1].astype(np.int64))[0]
             raise ModulusRangeError(f"entry {idx} = {value} lies outside Z_q, q = {self.q}")
+        if compact:
+            return u.reshape((*shape, self.K))
         return u.astype(np.int64).reshape((*shape, self.K))
 
     def check(self, x: Elems) -> None:
-        if not isinstance(x, np.ndarray) or x.dtype != np.int64 or x.shape[-1:] != (self.K,):
-            raise ModulusRangeError(f"LimbRing elements must be int64 arrays (..., {self.K})")
+        if (
+            not isinstance(x, np.ndarray)
+            or x.dtype not in (np.int64, np.uint16)
+            or x.shape[-1:] != (self.K,)
+        ):
+            raise ModulusRangeError(
+                f"LimbRing elements must be int64 (or uint16 storage) arrays (..., {self.K})"
+            )
 
 
 def make_ring(q: int, prefer_limbs: bool = False) -> Ring:

@@ -90,6 +90,7 @@ def _sample_grid(m_max: int) -> list[int]:
 
 def _smallest_beta(d: int, log_vol: float, sigma: float) -> int | None:
     """Smallest β in [2, d] meeting σ√β <= δ(β)^(2β−d−1)·exp(log_vol), or None."""
+
     def ok(beta: int) -> bool:
         lhs = math.log(sigma) + 0.5 * math.log(beta)
         rhs = (2 * beta - d - 1) * math.log(delta(beta)) + log_vol
