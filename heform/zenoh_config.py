@@ -8,7 +8,11 @@ defaults < the file < the flags. Built-in defaults:
 * multicast AND gossip scouting OFF unless the file sets them: the live system is a hub around
   one router with explicit endpoints, so nothing should ever discover or join a stranger;
 * a client connects to ``tcp/127.0.0.1:7447`` and a router listens there unless the file or a
-  flag gives endpoints.
+  flag gives endpoints;
+* a shared-memory pool of 128 MiB (zenoh's default is 16 MiB) for zenoh's transparent SHM
+  transport between processes on one host: a step request at N = 120 on the paper's modulus
+  is 26 MB, and a message that does not fit the pool is copied through the socket instead
+  (3× slower on loopback). Zenoh maps the pool lazily, so small fleets never touch most of it.
 
     >>> cfg = build_config(ZenohOptions(connect=("tcp/127.0.0.1:9000",)))
     >>> [cfg.get_json(k) for k in ("mode", "connect/endpoints", "scouting/multicast/enabled")]
@@ -35,6 +39,10 @@ log = logging.getLogger("heform.zenoh")
 Mode = Literal["client", "peer", "router"]
 
 DEFAULT_ENDPOINT: Final[str] = "tcp/127.0.0.1:7447"
+#: settings every heform process gets where the file leaves zenoh's stock value
+BUILTIN_DEFAULTS: Final[Mapping[str, Any]] = {
+    "transport/shared_memory/transport_optimization/pool_size": 128 * 1024 * 1024,
+}
 # Keys the helper turns off when the file leaves them unset (null in zenoh's Config).
 SCOUTING_KEYS: Final[tuple[str, ...]] = ("scouting/multicast/enabled", "scouting/gossip/enabled")
 # A client started a moment before its router retries this often (seconds).
@@ -140,7 +148,7 @@ def build_config(
         _insert(config, "connect/endpoints", list(options.connect))
     elif effective == "client" and _is_unset(config, "connect/endpoints"):
         _insert(config, "connect/endpoints", [DEFAULT_ENDPOINT])
-    for key, value in (defaults or {}).items():
+    for key, value in {**BUILTIN_DEFAULTS, **(defaults or {})}.items():
         if _is_unset(config, key):
             _insert(config, key, value)
     return config

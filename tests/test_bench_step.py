@@ -13,7 +13,10 @@ def test_quick_json_rows(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "step", "--quick", "--json", "--samples", "3"]) == 0
     rows = json.loads(capsys.readouterr().out)
     assert {(r["preset"], r["variant"]) for r in rows} == {
-        ("paper", "pooled"), ("paper", "fresh"), ("fast@N10", "pooled"), ("fast@N10", "fresh"),
+        ("paper", "pooled"),
+        ("paper", "fresh"),
+        ("fast@N10", "pooled"),
+        ("fast@N10", "fresh"),
     }
     for r in rows:
         assert r["decrypt_errors"] == 0

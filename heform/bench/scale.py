@@ -205,14 +205,18 @@ class SimAgent:
         )
         self.seq = time.time_ns() // 1000
 
-    def payload(self) -> tuple[int, bytes]:
-        """The prepared step with the next seq, encoded."""
+    def payload(self) -> tuple[int, bytearray]:
+        """The prepared step with the next seq, encoded (the template itself, patched).
+
+        ``put`` copies its payload before it returns, and only this agent's tick patches the
+        template, so handing out the buffer saves a copy of up to 26 MB per request.
+        """
         self.seq += 1
         if self._template is None:
             self._template = self._make_template()
         buf, offset = self._template
         buf[offset : offset + 8] = self.seq.to_bytes(8, "big")
-        return self.seq, bytes(buf)
+        return self.seq, buf
 
     def _make_template(self) -> tuple[bytearray, int]:
         """The canonical encoding once, and where its seq sits.

@@ -550,6 +550,21 @@ class LimbRing(Ring):
         res[tie] = True  # equal to q in every limb
         return res
 
+    def _first_ge_q(self, u: U16) -> int:
+        """Index of the first row of limbs u (M, K) whose value is >= q, or −1 if none is."""
+        if self.K % 2 == 0 and u.flags.c_contiguous:
+            # One pass over the top 32-bit words; rows that tie q's top word are settled
+            # limb by limb (for uniform entries, about one row in 2^(top bits of q)).
+            top = u.view(np.uint32)[:, -1]
+            qw = (self._qk_list[-1] << LIMB_BITS) | self._qk_list[-2]
+            if top.size == 0 or int(top.max()) < qw:
+                return -1
+            cand = np.flatnonzero(top >= qw)
+            bad = cand[self._ge_q(u[cand])]
+        else:
+            bad = np.flatnonzero(self._ge_q(u))
+        return int(bad[0]) if bad.size else -1
+
     def _below_q_u16(self, c: U16) -> npt.NDArray[np.bool_]:
         """Candidates (M, K) of the sampler (top limb masked on the fly) that lie below q."""
         K, tm = self.K, self._draw_top
@@ -1205,13 +1220,13 @@ class LimbRing(Ring):
             )
         u = np.frombuffer(data, dtype="<u2").reshape(n, self.K)
         if self._full:
-            bad = np.zeros(n, dtype=bool)
+            idx = -1
         elif self.pow2:
-            bad = u[:, -1] > int(self.top_mask)
+            over = np.flatnonzero(u[:, -1] > int(self.top_mask))
+            idx = int(over[0]) if over.size else -1
         else:
-            bad = self._ge_q(u)
-        if bad.any():
-            idx = int(np.flatnonzero(bad)[0])
+            idx = self._first_ge_q(u)
+        if idx >= 0:
             value = self.to_ints(u[idx : idx + 1].astype(np.int64))[0]
             raise ModulusRangeError(f"entry {idx} = {value} lies outside Z_q, q = {self.q}")
         if compact:
