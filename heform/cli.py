@@ -27,6 +27,8 @@ COMMANDS: Final[dict[str, str]] = {
     "reproduce": "heform.commands.reproduce",
     "schema": "heform.commands.schema",
 }
+#: commands that encrypt step after step in this process: they keep freed buffers (malloc.py)
+ENCRYPTING: Final[frozenset[str]] = frozenset({"agent", "simulate", "reproduce", "bench"})
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -48,6 +50,10 @@ def main(argv: list[str] | None = None) -> int:
     """Parse ``argv`` and dispatch to the chosen sub-command."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.command in ENCRYPTING:
+        from heform.malloc import retain_freed_buffers
+
+        retain_freed_buffers()
     try:
         return int(args._run(args))
     except KeyboardInterrupt:

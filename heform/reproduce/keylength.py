@@ -85,8 +85,10 @@ FIXED_TIME: Final[float] = 5.0
 # 5 mm settling tolerance in error: a sampled loop's timing is only defined to within Ts.
 TS_SAMPLES: Final[int] = 20
 TS: Final[float] = 0.1
-# Sampled steps are preceded by one untimed (but checked) step: one-off first-use costs.
-WARMUP_STEPS: Final[int] = 1
+# Sampled steps are preceded by untimed (but checked) steps: one-off first-use costs.
+WARMUP_STEPS: Final[int] = 2
+# This project's steps are cheap: at least this many are sampled per point, even in --quick.
+PROJECT_SAMPLES: Final[int] = 10
 # Band CSV resolution (the plot uses the full 5 ms grid).
 CSV_DT: Final[float] = 0.02
 # Constant delays of the plaintext sweep that locates the loop's delay-stability limit.
@@ -232,8 +234,11 @@ def _sample_fast(scenario: Scenario, preset: str, ms: list[list[AgentMeasurement
         scenario.agent_law(0), get_preset(preset), rng=CryptoRng.from_seed(_seed("sample", preset))
     )
     stepper = EncryptedStepper(agent)
-    stepper.step(ms[0][0])  # warm-up: evaluation keys get their float64 views on first use
-    return [stepper.step(m[0])[1] for m in ms[1:]]
+    # Warm-up: evaluation keys are packed on first use, and the first steps' buffers are new
+    # pages (≈ 2× a steady step at paper-N120).
+    for m in ms[:WARMUP_STEPS]:
+        stepper.step(m[0])
+    return [stepper.step(m[0])[1] for m in ms[WARMUP_STEPS:]]
 
 
 @dataclass
@@ -345,7 +350,7 @@ def _measure_points(cfg: KeylengthConfig, bar: Progress) -> list[Point]:
     scenario = keylength_scenario()
     points = [Point(s, n) for s in cfg.series for n in s.ns]
     by = {(p.series.key, p.n): p for p in points}
-    k_max = max([cfg.samples, *cfg.ext_samples.values()])
+    k_max = max([cfg.samples, PROJECT_SAMPLES, *cfg.ext_samples.values()])
     ms = _sample_measurements(scenario, k_max + WARMUP_STEPS)
     law = scenario.agent_law(0)
     from heform.reproduce.reference_step import side_by_side
@@ -361,9 +366,8 @@ def _measure_points(cfg: KeylengthConfig, bar: Progress) -> list[Point]:
             sbs = side_by_side(law, get_preset(p.preset), agent1, cfg.seed, WARMUP_STEPS)
             p.taus, p.agree = sbs.reference_seconds, (sbs.agree, sbs.checked)
             p.tau_source = f"{k} sampled whole pure-Python steps"
-            proj = by.get(("project-paper", p.n))
-            if proj is not None and cfg.live_runs == 0:
-                proj.taus, proj.tau_source = sbs.fast_seconds, f"{k} sampled real steps"
+            # This project's τ is sampled on its own below: interleaved with the reference's
+            # millions of Python ints, its steps measured up to 2× slower than they run alone.
         bar.advance(1, f"sampled {p.preset}")
     refs = [p for p in points if p.series.key == "python-paper"]
     for p in refs:
@@ -382,8 +386,9 @@ def _measure_points(cfg: KeylengthConfig, bar: Progress) -> list[Point]:
             p.tau_source = f"every step of {cfg.live_runs} live run(s) ({len(p.taus)} steps)"
         else:
             if not p.taus:
-                p.taus = _sample_fast(scenario, p.preset, ms[: cfg.samples + WARMUP_STEPS])
-                p.tau_source = f"{cfg.samples} sampled real steps"
+                k = max(cfg.samples, PROJECT_SAMPLES)
+                p.taus = _sample_fast(scenario, p.preset, ms[: k + WARMUP_STEPS])
+                p.tau_source = f"{k} sampled real steps"
             bar.advance(1, f"sampled {p.preset}")
     return points
 
