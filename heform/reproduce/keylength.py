@@ -349,7 +349,6 @@ def _measure_points(cfg: KeylengthConfig, bar: Progress) -> list[Point]:
     """Phase 1, sequential (timings must not compete with each other): samples and live runs."""
     scenario = keylength_scenario()
     points = [Point(s, n) for s in cfg.series for n in s.ns]
-    by = {(p.series.key, p.n): p for p in points}
     k_max = max([cfg.samples, PROJECT_SAMPLES, *cfg.ext_samples.values()])
     ms = _sample_measurements(scenario, k_max + WARMUP_STEPS)
     law = scenario.agent_law(0)
