@@ -91,3 +91,33 @@ def test_shared_multiplier_must_be_scalar() -> None:
     ctx, rng, sk, _ = _setup("paper")
     with pytest.raises(CiphertextShapeError, match="one integer"):
         mult_shared(ctx, ctx.enc2(sk, [1, 2], rng), ctx.enc(sk, [1, 2], rng))
+
+
+def test_operands_of_the_wrong_message_shape_are_refused() -> None:
+    ctx, rng, sk, keys = _setup("paper")
+    good = dict(
+        edge="1-2", z=ctx.enc2(sk, [1, 2], rng), z_inv=ctx.enc2(sk, 3, rng), e=ctx.enc(sk, 4, rng)
+    )
+    for field, bad in (
+        ("z", ctx.enc2(sk, 1, rng)),
+        ("z_inv", ctx.enc2(sk, [1, 2], rng)),
+        ("e", ctx.enc(sk, [4, 5], rng)),
+    ):
+        with pytest.raises(CiphertextShapeError, match=f"{field} must have message shape"):
+            evaluate_step(ctx, keys, [EdgeInput(**{**good, field: bad})])
+    est = EstimatorInput(ctx.enc(sk, [1, 2], rng), ctx.enc(sk, 1, rng), ctx.enc(sk, 0, rng))
+    with pytest.raises(CiphertextShapeError, match="y must have message shape"):
+        evaluate_step(ctx, keys, [EdgeInput(**good, estimator=est)])
+
+
+def test_evaluation_keys_are_packed_once_and_per_step_enc2_never() -> None:
+    # Evaluation keys live for the session (packed, cached on them); the agent's per-step
+    # Enc2 are read once in a single pass and keep no packed copy.
+    ctx, rng, sk, keys = _setup("paper")
+    edge = EdgeInput(
+        "1-2", ctx.enc2(sk, [10, -20], rng), ctx.enc2(sk, 500, rng), ctx.enc(sk, 7, rng)
+    )
+    out = evaluate_step(ctx, keys, [edge])
+    assert ctx.dec(sk, out[0].gradient).tolist() == [3 * 10 * 500 * 7, 3 * -20 * 500 * 7]
+    assert all(len(k._forms) == 1 for k in (keys.c1, keys.c2, keys.one, keys.gain))
+    assert not edge.z._forms and not edge.z_inv._forms

@@ -281,3 +281,28 @@ def test_enc2_ciphertext_shape() -> None:
     assert isinstance(m, Enc2Ciphertext)
     assert m.shape == (2, 2)
     assert ctx.ring.shape(m.data) == (2, 2, 264, 11)
+
+
+@pytest.mark.parametrize("name", ["paper", "paper-N30@N12", "fast@N12", "u64@N12"])
+def test_one_pass_and_prepared_products_are_identical(name: str) -> None:
+    # Both forms of ×_C compute D(c)·M mod q exactly: the same ciphertext, bit for bit.
+    ctx = Context.for_preset(name)
+    rng = CryptoRng.from_seed(f"forms/{name}")
+    sk = ctx.keygen(rng)
+    c = ctx.enc(sk, [3, -4, 5], rng)
+    cold = ctx.enc2(sk, 7, rng)
+    warm = ctx.prepare_multiplier(Enc2Ciphertext(cold.params, cold.data))
+    assert ctx.prepare_multiplier(warm) is warm
+    a = ctx.mult_shared(cold, c)
+    b = ctx.mult_shared(warm, c)
+    assert np.array_equal(a.data, b.data)
+    assert ctx.dec(sk, a).tolist() == [21, -28, 35]
+    many = ctx.enc2(sk, [2, 3, 4], rng)
+    assert ctx.dec(sk, ctx.mult(many, c)).tolist() == [6, -12, 20]
+    assert ctx.dec(sk, ctx.mult(ctx.prepare_multiplier(many), c)).tolist() == [6, -12, 20]
+
+
+def test_shared_multiplier_must_encrypt_one_integer(paper: tuple) -> None:
+    ctx, sk, rng = paper
+    with pytest.raises(CiphertextShapeError, match="one integer"):
+        ctx.mult_shared(ctx.enc2(sk, [1, 2], rng), ctx.enc(sk, [1, 2], rng))

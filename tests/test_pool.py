@@ -87,3 +87,30 @@ def test_empty_message_takes_no_blocks() -> None:
     assert m.shape == (0,)
     assert ctx.ring.shape(m.data) == (0, 264, 11)
     assert pool.misses == 0
+
+
+def test_a_whole_batch_leaves_as_one_contiguous_view() -> None:
+    # An agent takes a step's Enc2 masks at once: no copy of megabytes, and still fresh masks.
+    ctx = Context.for_preset("paper")
+    rng = CryptoRng.from_seed("batch-view")
+    sk = ctx.keygen(rng)
+    with ZeroPool(ctx, sk, capacity=5, rng=rng.spawn("pool"), batch=3) as pool:
+        assert pool.capacity == 6  # whole batches only
+        assert pool.wait_filled(6, timeout=TIMEOUT)
+        pool.close()
+        first = pool.take(3)
+        second = pool.take(3)
+        assert first.base is not None and first.flags.c_contiguous
+        assert first.dtype == np.uint16  # the limb ring's storage form
+        assert not np.shares_memory(first, second)
+        m = ctx.enc2(sk, [2, 3, 4], pool=None, rng=rng)
+        assert m.data.dtype == np.uint16
+        # A take that spans two batches is stacked, and decrypts all the same.
+    with ZeroPool(ctx, sk, capacity=4, rng=rng.spawn("pool2"), batch=2) as pool:
+        assert pool.wait_filled(4, timeout=TIMEOUT)
+        pool.close()
+        pool.take(1)
+        spanning = ctx.enc2(sk, [5, 6], pool=pool)
+        c = ctx.enc(sk, [7, 8], rng)
+        assert ctx.dec(sk, ctx.mult(spanning, c)).tolist() == [35, 48]
+        assert pool.misses == 0

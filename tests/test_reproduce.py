@@ -144,6 +144,26 @@ def test_keylength_fast_preset_bands_overlap(quick: tuple[dict[str, Any], Path, 
         assert cmp["bands_overlap"], cmp
 
 
+def test_keylength_paper_moduli_do_not_degrade_with_n(
+    quick: tuple[dict[str, Any], Path, float],
+) -> None:
+    """This project on the paper's own moduli: N = 120 settles like N = 30 and does not lag.
+
+    Its step at N = 120 (≈ 70 ms when the host is quiet) stays inside Ts, where the paper's
+    took seconds; the bands must overlap whenever every sampled step was within half a period.
+    """
+    kl = quick[0]["keylength"]
+    cmp = kl["comparisons"]["project-paper/N120_vs_N30"]
+    p120 = kl["points"]["project-paper/N120"]
+    py120 = kl["points"]["python-paper/N120"]
+    for n in (30, 120):
+        assert kl["points"][f"project-paper/N{n}"]["settled_fraction"] == 1.0
+    assert not cmp["lags"], cmp
+    assert p120["tau_median_s"] < py120["tau_median_s"] / 10
+    if p120["tau_p97_5_s"] <= kl["ts_s"] / 2:
+        assert cmp["bands_overlap"], cmp
+
+
 def test_keylength_reference_step_decrypts_like_the_fast_path(
     quick: tuple[dict[str, Any], Path, float],
 ) -> None:

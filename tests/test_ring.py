@@ -226,6 +226,66 @@ def test_packed_mult_matches_python(data: st.DataObject, base: int, balanced: bo
     assert ints(ring, out) == want
 
 
+@PROPERTY
+@given(st.data(), st.sampled_from([2, 10, 2**16]), st.booleans(), st.integers(1, 3))
+def test_one_pass_mult_matches_python(
+    data: st.DataObject, base: int, balanced: bool, batch: int
+) -> None:
+    # ×_C without a packed form: one matrix, several ciphertexts, on storage-form matrices.
+    _, q, u64 = data.draw(st.sampled_from(RINGS))
+    ring = ring_of(q, u64)
+    cols = data.draw(st.integers(1, 5))
+    length = n_digits(q, base)
+    rows = length * cols
+    m = [data.draw(elements(q, cols, cols)) for _ in range(rows)]
+    cs = [data.draw(elements(q, cols, cols)) for _ in range(batch)]
+    xm, xc = ring.compact(ring.from_ints(m)), ring.from_ints(cs)
+    want = []
+    for c in cs:
+        digits = [reference_digits(v, q, base, length, balanced) for v in c]
+        d_major = [digits[j][i] for i in range(length) for j in range(cols)]
+        want.append([sum(d_major[r] * m[r][k] for r in range(rows)) % q for k in range(cols)])
+    out = ring.mult_cold(xc, base, length, balanced, xm)
+    canonical(ring, out)
+    assert out.shape == xc.shape
+    assert [ints(ring, row) for row in out] == want
+    if isinstance(ring, LimbRing):  # int64 working limbs give the same products
+        assert ints(ring, ring.mult_cold(xc, base, length, balanced, xm.astype(np.int64))) == [
+            v for row in want for v in row
+        ]
+
+
+@pytest.mark.parametrize("q", [10**24, 10**25, 2**96, 3 * 10**20 + 7])
+def test_limb_storage_form_is_uint16_and_exact(q: int) -> None:
+    ring = LimbRing(q)
+    vals = [0, 1, q // 2, q - 1]
+    x = ring.from_ints(vals)
+    u = ring.compact(x)
+    assert u.dtype == np.uint16 and ints(ring, u) == vals
+    ring.check(u)
+    assert ring.compact(u) is u
+    back = ring.from_bytes(ring.to_bytes(u), (4,), compact=True)
+    assert back.dtype == np.uint16 and not back.flags.writeable  # a view of the bytes
+    assert ints(ring, back) == vals
+
+
+@pytest.mark.parametrize("q", [10**24, 10**25, 3 * 10**20 + 7])
+def test_from_bytes_settles_ties_on_the_top_word_exactly(q: int) -> None:
+    # Entries whose top 32-bit word (or top limb) equals q's: valid just below q, refused at q.
+    ring = LimbRing(q)
+    width = ring.width
+    top_shift = 16 * (ring.K - 2) if ring.K % 2 == 0 else 16 * (ring.K - 1)
+    tie_low = (q >> top_shift) << top_shift  # same top word as q, lowest below it
+    for compact in (False, True):
+        good = [tie_low, q - 1, 5]
+        data = b"".join(v.to_bytes(width, "little") for v in good)
+        assert ints(ring, ring.from_bytes(data, (3,), compact=compact)) == good
+        bad = [tie_low, 7, q]
+        data = b"".join(v.to_bytes(width, "little") for v in bad)
+        with pytest.raises(ModulusRangeError, match=f"entry 2 = {q} "):
+            ring.from_bytes(data, (3,), compact=compact)
+
+
 # -- Dec ------------------------------------------------------------------------------------
 def reference_round(x: int, q: int, lscale: int, p: int) -> tuple[int, int]:
     """Centre x, m = ⌈x/L⌋ half up, centred in Z_p, and the noise x − L·m."""

@@ -57,6 +57,22 @@ def test_flags_override_the_file_and_the_file_overrides_defaults(tmp_path: Path)
     assert get(cfg, "connect/endpoints") == ["tcp/127.0.0.1:9"]
 
 
+SHM_POOL = "transport/shared_memory/transport_optimization/pool_size"
+
+
+def test_shared_memory_pool_fits_a_large_step_unless_the_file_sets_it(tmp_path: Path) -> None:
+    # A paper-N120 step request is 26 MB: zenoh's stock 16 MiB pool would send it by socket.
+    stock = get(zenoh.Config(), SHM_POOL)
+    assert isinstance(stock, int) and stock < 26_000_000
+    for mode in ("client", "router"):
+        assert get(build_config(ZenohOptions(), mode=mode), SHM_POOL) == 128 * 1024 * 1024  # type: ignore[arg-type]
+    f = tmp_path / "z.json5"
+    f.write_text(
+        "{ transport: { shared_memory: { transport_optimization: { pool_size: 4194304 } } } }"
+    )
+    assert get(build_config(ZenohOptions(config_file=f)), SHM_POOL) == 4194304
+
+
 def test_missing_or_broken_file_is_a_clear_error(tmp_path: Path) -> None:
     with pytest.raises(ZenohConfigError, match="does not exist"):
         build_config(ZenohOptions(config_file=tmp_path / "nope.json5"))
