@@ -241,7 +241,11 @@ class ReplicaSet:
                 if put and not self._own_token:
                     # Others see us from now on (first declaration, or back after the router
                     # dropped our session): wait for them to notice before taking agents.
-                    self._resettle_locked(self._clock(), "own token visible")
+                    # The first time is every start: not worth a warning; a return is.
+                    first = self.counters.resettles == 0
+                    self._resettle_locked(
+                        self._clock(), "own token visible", logging.INFO if first else None
+                    )
                 elif not put and self._epoch is not None:
                     self._epoch = None
                     self.counters.resettles += 1
@@ -464,12 +468,18 @@ class ReplicaSet:
             )
             self._handover(agent_id, pending.seq)
 
-    def _resettle_locked(self, now: float, why: str) -> None:
-        """Serve nothing new for settle_s from now (lock held)."""
+    def _resettle_locked(self, now: float, why: str, level: int | None = None) -> None:
+        """Serve nothing new for settle_s from now (lock held); logged at WARNING by default."""
         self._epoch = now
         self._scan_at = now + self.settle_s
         self.counters.resettles += 1
-        log.warning("replica %s: %s; re-settling for %.2f s", self.edge_id, why, self.settle_s)
+        log.log(
+            logging.WARNING if level is None else level,
+            "replica %s: %s; re-settling for %.2f s",
+            self.edge_id,
+            why,
+            self.settle_s,
+        )
 
     # -- metrics --------------------------------------------------------------------------------
     def summary(self) -> dict[str, Any]:
