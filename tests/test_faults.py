@@ -7,6 +7,7 @@ reported in docs/reliability.md.
 
 from __future__ import annotations
 
+import logging
 import math
 import signal
 import time
@@ -409,3 +410,16 @@ def test_frozen_edge_is_detected_by_lease_expiry(tmp_path: Path) -> None:
     assert max(takeover) < LEASE_MS / 1000 + TAKEOVER_BOUND_S
     assert out["missed_deadlines"] == 0
     assert_converged(out)
+
+
+def test_first_own_token_is_routine_and_its_return_a_warning(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    h = _Harness()
+    with caplog.at_level(logging.INFO, logger="heform.edge.replicas"):
+        h.token("edge-a", put=True)  # every start: INFO
+        h.advance(0.3)
+        h.token("edge-a", put=False)
+        h.token("edge-a", put=True)  # back after the router dropped us: WARNING
+    levels = [r.levelno for r in caplog.records if "own token visible" in r.getMessage()]
+    assert levels == [logging.INFO, logging.WARNING]
