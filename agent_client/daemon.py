@@ -80,6 +80,8 @@ DEFAULT_REGISTER_TIMEOUT_S: Final[float] = 30.0
 MAX_STEP_ATTEMPTS: Final[int] = 3
 # Granularity of every wait: how fast SIGINT/SIGTERM is noticed at worst.
 POLL_S: Final[float] = 0.05
+#: per-step μ̂ kept for the metrics JSON (an hour at 10 Hz; longer runs keep the first hour)
+TRACE_MAX_STEPS: Final[int] = 36_000
 # Microseconds since the epoch start the sequence: a restarted agent (same key file, same key
 # set) continues above every seq the edge has seen, with no state kept on disk.
 SEQ_CLOCK_NS_PER_SEQ: Final[int] = 1000
@@ -421,6 +423,8 @@ class AgentMetrics:
     errors: dict[str, int] = field(default_factory=dict)
     mu_hat_max_abs_diff_vs_plain: float = 0.0
     last_t: int | None = None
+    #: (t, μ̂ after step t on every estimating edge), at most TRACE_MAX_STEPS entries
+    mu_hat_trace: list[tuple[int, list[float]]] = field(default_factory=list)
 
 
 class AgentDaemon:
@@ -621,6 +625,13 @@ class AgentDaemon:
         )
 
     # -- metrics ----------------------------------------------------------------------------
+    def record_trace(self, t: int) -> None:
+        """Keep μ̂ after step t (late or lost steps repeat the previous value)."""
+        trace = self.metrics.mu_hat_trace
+        if len(trace) < TRACE_MAX_STEPS:
+            mu = self.agent.mu_hat()
+            trace.append((t, [float(mu[k]) for k in sorted(mu)]))
+
     def summary(self) -> dict[str, Any]:
         """The metrics JSON."""
         m = self.metrics
@@ -661,6 +672,11 @@ class AgentDaemon:
             "noise_bits_budget": math.log2(self.params.L / 2),
             "predicted_first_wrong_decryption_step": watch.predicted_failure_step(),
             "faults": fault_stats(self.edge._step_pub),
+            "mu_hat_trace": {
+                "edges": [self.labels[k] for k in sorted(self.agent.mu_hat())],
+                "t": [t for t, _ in m.mu_hat_trace],
+                "mu_hat": [v for _, v in m.mu_hat_trace],
+            },
         }
 
     def write_metrics(self) -> None:
@@ -830,6 +846,7 @@ def run_agent(daemon: AgentDaemon, link: SimLink) -> None:
             daemon.metrics.latencies_ms.append(outcome.latency_ms)
         daemon.metrics.compute_ms.append(outcome.compute_ms)
         daemon.metrics.last_t = outcome.t
+        daemon.record_trace(outcome.t)
         if m is not None:
             daemon.log_step(outcome, m, msg.time_s)
     if link.done:

@@ -83,6 +83,8 @@ POLL_S: Final[float] = 0.05
 STALE_STEPS: Final[int] = 10
 DONE_PERIOD_S: Final[float] = 0.1
 DONE_REPEATS: Final[int] = 20
+#: per-step traces kept in the state file (an hour at 10 Hz; longer runs keep the first hour)
+TRACE_MAX_STEPS: Final[int] = 36_000
 # Real time: if the sim falls this many periods behind, restart the schedule instead of bursting.
 MAX_LAG_PERIODS: Final[int] = 5
 # Seed offset of the visualisation LIDAR: its noise must not consume the world's random stream.
@@ -295,6 +297,8 @@ class SimProcess:
         self.board = CommandBoard(self.n)
         self.held_steps = [0] * self.n
         self.overruns = 0
+        # Head-side distance error of every edge at every step (bounded: TRACE_MAX_STEPS).
+        self.error_trace: list[list[float]] = []
         self._vis_lidar: Lidar | None = None
         self.attach_rerun(rerun)
 
@@ -355,6 +359,14 @@ class SimProcess:
         )
 
     # ---- rerun ----------------------------------------------------------------------------------
+
+    def _trace_errors(self) -> None:
+        """Append this step's head-side distance errors (true distance − d*_head) per edge."""
+        if len(self.error_trace) < TRACE_MAX_STEPS:
+            err = _distances(self.scenario, self.world.positions()) - np.asarray(
+                self.scenario.d_head
+            )
+            self.error_trace.append([float(v) for v in err])
 
     def _log_world(self, t: int, measurements: Sequence[Any] | None) -> None:
         """World entities at step t: robots, trails, edges by error, LIDAR returns."""
@@ -475,6 +487,7 @@ class SimProcess:
                     self._publish_measurements(pubs, t, meas)
                     heartbeat_pub.put(self._status(t, done=False))
                     self._log_world(t, meas)
+                    self._trace_errors()
                     if cfg.lockstep:
                         if not self._wait_lockstep(pubs, t, meas):
                             break
@@ -489,6 +502,7 @@ class SimProcess:
                     self.world.apply(u)
                     t += 1
                 self._log_world(t, None)
+                self._trace_errors()
                 acknowledged = self._announce_done(status_pub, t)
                 for p in (*pubs, heartbeat_pub, status_pub):
                     p.undeclare()
@@ -503,6 +517,8 @@ class SimProcess:
             "lidar_misses": int(getattr(self.world, "lidar_misses", 0)),
             "overruns": self.overruns,
             "wall_time_s": time.monotonic() - started,
+            # one row per step t = 0…steps (the last after the final command), edges in order
+            "distance_error_trace": self.error_trace,
         }
         state = state_summary(
             self.scenario,

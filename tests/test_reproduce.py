@@ -114,6 +114,11 @@ def test_convergence_live_part_ran_or_was_skipped(
     in_process = conv["worlds"]["pymunk"]["mu_hat_final_encrypted"]
     for edge, value in (live["mu_hat_final"] or {}).items():
         assert abs(value - in_process[edge]) < 1e-3
+    # Its per-step trace (heform up --trace-out) is plotted, and the lockstep run, with the
+    # same seed and keys, is the in-process run step for step.
+    assert live["trace_points"] > 1
+    assert live["mu_hat_max_abs_diff_live_vs_in_process"] <= 1e-9
+    assert live["distance_error_max_abs_diff_live_vs_in_process"] <= 1e-9
 
 
 def test_keylength_pure_python_lags_at_large_n(quick: tuple[dict[str, Any], Path, float]) -> None:

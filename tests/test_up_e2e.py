@@ -43,9 +43,10 @@ def assert_gone(stderr: str, port: int) -> None:
 
 def test_lockstep_run_converges_like_the_in_process_simulation(tmp_path: Path) -> None:
     rrd = tmp_path / "run.rrd"
+    trace_file = tmp_path / "trace.json"
     r, port = up(
         "--agents", "3", "--lockstep", "--duration", "30", "--rerun", f"save:{rrd}", "--json",
-        timeout=170,
+        "--trace-out", str(trace_file), timeout=170,
     )  # fmt: skip
     assert r.returncode == 0, r.stderr[-4000:]
     out = json.loads(r.stdout)
@@ -64,7 +65,38 @@ def test_lockstep_run_converges_like_the_in_process_simulation(tmp_path: Path) -
     assert set(out["exit_codes"].values()) == {0}
     assert len(out["exit_codes"]) == 6  # router, edge, 3 agents, sim
     assert rrd.is_file() and rrd.stat().st_size > 0
+    # The per-step trace: t = 0…300, ends where the run's final metrics end.
+    trace = json.loads(trace_file.read_text())
+    assert trace["steps"] == 300
+    series = trace["trace"]
+    assert all(len(v) == 301 for v in series.values())
+    for lab, v in mu.items():
+        assert series[f"mu_hat/{lab}"][0] == 0.0
+        assert series[f"mu_hat/{lab}"][-1] == pytest.approx(v, abs=1e-12)
+    for lab, e in out["distance_errors"].items():
+        assert series[f"distance_error/{lab}"][-1] == pytest.approx(e, abs=1e-12)
+    assert series["distance_error/1-2"][0] == pytest.approx(0.1, abs=1e-9)  # the paper's start
     assert_gone(r.stderr, port)
+
+
+def test_merge_trace_aligns_agents_and_world() -> None:
+    # μ̂ after step t belongs at t + 1; a step without a result keeps the previous value.
+    from heform.commands.up import merge_trace
+
+    state = {"distance_error_trace": [[0.1, 0.0], [0.05, 0.01], [0.02, 0.0], [0.01, 0.0]]}
+    agents = [
+        {"mu_hat_trace": {"edges": ["1-2"], "t": [0, 2], "mu_hat": [[0.02], [0.05]]}},
+        None,  # an agent that wrote no metrics
+        {"mu_hat_trace": {"edges": [], "t": [0, 1, 2], "mu_hat": [[], [], []]}},
+    ]
+    got = merge_trace(state, agents, ("1-2", "2-3"), 0.1)
+    assert got["steps"] == 3
+    tr = got["trace"]
+    assert tr["t"] == [0.0, 0.1, 0.2, 0.3]
+    assert tr["distance_error/2-3"] == [0.0, 0.01, 0.0, 0.0]
+    assert tr["mu_hat/1-2"] == [0.0, 0.02, 0.02, 0.05]
+    assert "mu_hat/2-3" not in tr
+    assert merge_trace(None, agents, ("1-2",), 0.1)["steps"] == 0
 
 
 def test_agent_count_must_match_the_graph() -> None:

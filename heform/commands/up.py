@@ -108,6 +108,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="give up after S wall seconds (default: none in lockstep, duration + 60 otherwise)",
     )  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print the run's metrics as JSON")
+    parser.add_argument(
+        "--trace-out", type=Path, default=None, metavar="FILE",
+        help="write the per-step trace (μ̂ and head-side distance error per edge) as JSON",
+    )  # fmt: skip
     parser.add_argument("--verbose", action="store_true", help="show every child's log on stderr")
     add_rerun_arguments(parser)
 
@@ -147,9 +151,41 @@ def aggregate(
     }
 
 
+def merge_trace(
+    state: dict[str, Any] | None,
+    agents: list[dict[str, Any] | None],
+    edge_labels: tuple[str, ...],
+    ts: float,
+) -> dict[str, Any]:
+    """One per-step trace of the run: series over t = 0…steps, keyed ``what/EDGE``.
+
+    Head-side distance errors come from the world's true positions; μ̂ from the tail agent of
+    each estimating edge (μ̂(0) = 0, then its value after step t − 1; a step without a fresh
+    result keeps the previous value).
+    """
+    rows = [] if state is None else state.get("distance_error_trace") or []
+    n = len(rows)
+    series: dict[str, list[float]] = {"t": [round(k * ts, 9) for k in range(n)]}
+    for k, lab in enumerate(edge_labels):
+        series[f"distance_error/{lab}"] = [float(r[k]) for r in rows]
+    for a in agents:
+        tr = None if a is None else a.get("mu_hat_trace")
+        if not tr:
+            continue
+        after = dict(zip(tr["t"], tr["mu_hat"], strict=True))
+        for j, lab in enumerate(tr["edges"]):
+            vals, cur = [], 0.0
+            for step in range(n):
+                if step - 1 in after:
+                    cur = float(after[step - 1][j])
+                vals.append(cur)
+            series[f"mu_hat/{lab}"] = vals
+    return {"ts": ts, "steps": max(0, n - 1), "trace": series}
+
+
 def _agent_brief(a: dict[str, Any]) -> dict[str, Any]:
-    """One agent's metrics without the raw latency samples."""
-    return {k: v for k, v in a.items() if k != "latency_samples_ms"}
+    """One agent's metrics without the raw per-step samples (latencies, μ̂ trace)."""
+    return {k: v for k, v in a.items() if k not in ("latency_samples_ms", "mu_hat_trace")}
 
 
 def _print_table(out: dict[str, Any]) -> None:
@@ -494,6 +530,11 @@ def _finish(
             "sim": None if state is None else {k: state.get(k) for k in SIM_STATE_KEYS},
         }
     )
+    if args.trace_out is not None:
+        trace = merge_trace(state, agents, scenario.graph.edge_labels, args.ts)
+        args.trace_out.parent.mkdir(parents=True, exist_ok=True)
+        args.trace_out.write_text(json.dumps(trace))
+        sup.say(f"per-step trace ({trace['steps']} steps) in {args.trace_out}")
     if args.json:
         print(json.dumps(out, sort_keys=True))
     else:

@@ -373,6 +373,30 @@ def _live_overlay(
             )
 
 
+def _live_vs_in_process(
+    live: dict[str, Any], runs: list[WorldRun], labels: tuple[str, ...]
+) -> dict[str, float | None]:
+    """max |live − in process| of μ̂ and of the distance errors, same world, common steps."""
+    trace = live.get("trace")
+    wr = next((w for w in runs if w.world == live.get("world")), None)
+    out: dict[str, float | None] = {"mu_hat_max_abs_diff_live_vs_in_process": None}
+    out["distance_error_max_abs_diff_live_vs_in_process"] = None
+    if not trace or wr is None:
+        return out
+    for what, arr, key in (
+        ("mu_hat", wr.mu_enc, "mu_hat_max_abs_diff_live_vs_in_process"),
+        ("error", wr.err_enc, "distance_error_max_abs_diff_live_vs_in_process"),
+    ):
+        diffs = []
+        for k, lab in enumerate(labels):
+            series = _trace_series(trace, what, lab)
+            if series:
+                n = min(len(series), arr.shape[0])
+                diffs.append(float(np.max(np.abs(np.asarray(series[:n]) - arr[:n, k]))))
+        out[key] = max(diffs) if diffs else None
+    return out
+
+
 def run_convergence(cfg: ConvergenceConfig, out_dir: Path) -> dict[str, Any]:
     """Run both worlds (and the live system), write convergence.{png,csv,json}."""
     quiet()
@@ -414,6 +438,7 @@ def run_convergence(cfg: ConvergenceConfig, out_dir: Path) -> dict[str, Any]:
     _plot(out_dir / "convergence.png", runs, live, labels)
     live_out = {k: v for k, v in live.items() if k != "trace"}
     live_out["trace_points"] = len(next(iter(live["trace"].values()))) if live.get("trace") else 0
+    live_out.update(_live_vs_in_process(live, runs, labels))
     summary = {
         "figure": "convergence",
         "quick": cfg.quick,
