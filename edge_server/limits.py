@@ -16,10 +16,7 @@
 
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
 import logging
-import sys
 from typing import Any, Final
 
 log = logging.getLogger("heform.edge")
@@ -38,15 +35,8 @@ M_ARENA_MAX: Final[int] = -8  # from glibc's malloc.h
 
 def cap_malloc_arenas(arenas: int = MALLOC_ARENAS) -> bool:
     """Limit glibc's malloc arenas (call before zenoh starts its threads); False elsewhere."""
-    if not sys.platform.startswith("linux"):
-        return False
-    name = ctypes.util.find_library("c")
-    if name is None:
-        return False
-    try:
-        libc = ctypes.CDLL(name)
-        ok = bool(libc.mallopt(M_ARENA_MAX, arenas))
-    except (OSError, AttributeError):  # musl and friends: no mallopt, nothing to cap
-        return False
+    from heform.malloc import mallopt
+
+    ok = mallopt(M_ARENA_MAX, arenas)
     log.debug("malloc arenas capped at %d: %s", arenas, ok)
     return ok

@@ -31,20 +31,24 @@ _M_TRIM_THRESHOLD: Final[int] = -1  # glibc malloc.h
 _M_MMAP_THRESHOLD: Final[int] = -3
 
 
-def retain_freed_buffers(
-    mmap_threshold: int = MMAP_THRESHOLD, trim_threshold: int = TRIM_THRESHOLD
-) -> bool:
-    """Keep freed large buffers for reuse (glibc only); False where there is nothing to tune."""
+def mallopt(param: int, value: int) -> bool:
+    """glibc's ``mallopt(param, value)``; False where there is none (not Linux, musl, …)."""
     if not sys.platform.startswith("linux"):
         return False
     name = ctypes.util.find_library("c")
     if name is None:
         return False
     try:
-        libc = ctypes.CDLL(name)
-        ok = bool(libc.mallopt(_M_MMAP_THRESHOLD, mmap_threshold))
-        ok = bool(libc.mallopt(_M_TRIM_THRESHOLD, trim_threshold)) and ok
+        return bool(ctypes.CDLL(name).mallopt(param, value))
     except (OSError, AttributeError):  # musl and friends: no mallopt
         return False
+
+
+def retain_freed_buffers(
+    mmap_threshold: int = MMAP_THRESHOLD, trim_threshold: int = TRIM_THRESHOLD
+) -> bool:
+    """Keep freed large buffers for reuse (glibc only); False where there is nothing to tune."""
+    ok = mallopt(_M_MMAP_THRESHOLD, mmap_threshold)
+    ok = mallopt(_M_TRIM_THRESHOLD, trim_threshold) and ok
     log.debug("malloc keeps freed buffers up to %d bytes: %s", mmap_threshold, ok)
     return ok

@@ -168,6 +168,21 @@ def block_entries(ctx: Context, kind: Kind, shape: Sequence[int]) -> tuple[int, 
     return (*shape, *tail)
 
 
+def step_request_bytes(ctx: Context, n_edges: int) -> int:
+    """An upper bound of one encoded ``step`` of an agent with ``n_edges`` edges.
+
+    Per edge: z̄ (2 Enc2), z̃̄ (1 Enc2), ē and, where it estimates, ȳ, μ̄, ξ̄̄ (4 Enc at most),
+    plus 1 KiB per edge and 1 KiB for field names, headers and labels.
+
+    >>> step_request_bytes(context_for("paper-N120"), 2) // 10**6
+    26
+    """
+    width = ctx.ring.width
+    enc2 = math.prod(block_entries(ctx, "enc2", ())) * width
+    enc = math.prod(block_entries(ctx, "enc", ())) * width
+    return n_edges * (3 * enc2 + 4 * enc + 1024) + 1024
+
+
 def _custom(kind: str, message: str) -> PydanticCustomError:
     """A validation error whose type the codec maps onto an ErrorCode."""
     return PydanticCustomError(f"heform_{kind}", message)

@@ -302,3 +302,22 @@ def test_agent_process_refuses_a_loose_key_file(router: str, tmp_path: Path) -> 
     )  # fmt: skip
     assert r.returncode == 2
     assert "permissions" in r.stderr
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--preset", "nope"], "unknown parameter set 'nope'"),
+        (["--graph", "pentagon"], "pentagon"),
+        (["--id", "7"], "7"),
+    ],
+)
+def test_agent_process_refuses_bad_configuration_before_connecting(
+    args: list[str], message: str
+) -> None:
+    # No router anywhere: a bad configuration must be refused before any session is opened.
+    argv = [*PY, "agent", "--rerun", "off", "--connect", "tcp/127.0.0.1:9", "--id", "0", *args]
+    r = subprocess.run(argv, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2, r.stderr
+    assert "Traceback" not in r.stderr
+    assert message in r.stderr

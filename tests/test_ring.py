@@ -199,6 +199,16 @@ def test_combine(data: st.DataObject) -> None:
         assert ints(ring, ring.combine(np.array(d), xm.astype(np.float64))) == want
 
 
+def reference_mult(
+    m: list[list[int]], c: list[int], q: int, base: int, length: int, balanced: bool
+) -> list[int]:
+    """D(c)·M mod q on Python ints, M with l·C rows in digit-major order (the rows of R)."""
+    cols = len(c)
+    digits = [reference_digits(v, q, base, length, balanced) for v in c]
+    d_major = [digits[j][i] for i in range(length) for j in range(cols)]
+    return [sum(d_major[r] * m[r][k] for r in range(length * cols)) % q for k in range(cols)]
+
+
 @PROPERTY
 @given(st.data(), st.sampled_from([2, 10, 2**16]), st.booleans())
 def test_packed_mult_matches_python(data: st.DataObject, base: int, balanced: bool) -> None:
@@ -211,9 +221,7 @@ def test_packed_mult_matches_python(data: st.DataObject, base: int, balanced: bo
     m = [data.draw(elements(q, cols, cols)) for _ in range(rows)]
     c = data.draw(elements(q, cols, cols))
     xm, xc = ring.from_ints(m), ring.from_ints(c)
-    digits = [reference_digits(v, q, base, length, balanced) for v in c]
-    d_major = [digits[j][i] for i in range(length) for j in range(cols)]
-    want = [sum(d_major[r] * m[r][k] for r in range(rows)) % q for k in range(cols)]
+    want = reference_mult(m, c, q, base, length, balanced)
     dmax = max(base - 1, (base + 1) // 2)
     packed = ring.pack_matrix(xm, dmax, length)
     if packed is None:
@@ -240,11 +248,7 @@ def test_one_pass_mult_matches_python(
     m = [data.draw(elements(q, cols, cols)) for _ in range(rows)]
     cs = [data.draw(elements(q, cols, cols)) for _ in range(batch)]
     xm, xc = ring.compact(ring.from_ints(m)), ring.from_ints(cs)
-    want = []
-    for c in cs:
-        digits = [reference_digits(v, q, base, length, balanced) for v in c]
-        d_major = [digits[j][i] for i in range(length) for j in range(cols)]
-        want.append([sum(d_major[r] * m[r][k] for r in range(rows)) % q for k in range(cols)])
+    want = [reference_mult(m, c, q, base, length, balanced) for c in cs]
     out = ring.mult_cold(xc, base, length, balanced, xm)
     canonical(ring, out)
     assert out.shape == xc.shape

@@ -14,11 +14,14 @@ zenoh = pytest.importorskip("zenoh")
 from heform.supervisor import free_port  # noqa: E402
 from heform.zenoh_config import (  # noqa: E402
     DEFAULT_ENDPOINT,
+    SHM_POOL_KEY,
+    STOCK_SHM_POOL_BYTES,
     ZenohConfigError,
     ZenohOptions,
     add_zenoh_arguments,
     build_config,
     open_session,
+    shm_pool_defaults,
 )
 
 
@@ -57,20 +60,28 @@ def test_flags_override_the_file_and_the_file_overrides_defaults(tmp_path: Path)
     assert get(cfg, "connect/endpoints") == ["tcp/127.0.0.1:9"]
 
 
-SHM_POOL = "transport/shared_memory/transport_optimization/pool_size"
-
-
-def test_shared_memory_pool_fits_a_large_step_unless_the_file_sets_it(tmp_path: Path) -> None:
+def test_shared_memory_pool_is_sized_by_what_the_sender_publishes(tmp_path: Path) -> None:
     # A paper-N120 step request is 26 MB: zenoh's stock 16 MiB pool would send it by socket.
-    stock = get(zenoh.Config(), SHM_POOL)
-    assert isinstance(stock, int) and stock < 26_000_000
-    for mode in ("client", "router"):
-        assert get(build_config(ZenohOptions(), mode=mode), SHM_POOL) == 128 * 1024 * 1024  # type: ignore[arg-type]
+    from protocol.wire import context_for, step_request_bytes
+
+    stock = get(zenoh.Config(), SHM_POOL_KEY)
+    assert stock == STOCK_SHM_POOL_BYTES
+    assert get(build_config(ZenohOptions()), SHM_POOL_KEY) == stock  # small fleets: no cost
+    assert shm_pool_defaults(step_request_bytes(context_for("paper"), 2)) == {}
+    big = step_request_bytes(context_for("paper-N120"), 2)
+    assert 26_000_000 < big < 27_000_000
+    defaults = shm_pool_defaults(big)
+    assert defaults[SHM_POOL_KEY] >= 3 * big and defaults[SHM_POOL_KEY] % (1 << 20) == 0
+    assert (
+        get(build_config(ZenohOptions(), defaults=defaults), SHM_POOL_KEY) == defaults[SHM_POOL_KEY]
+    )
     f = tmp_path / "z.json5"
     f.write_text(
         "{ transport: { shared_memory: { transport_optimization: { pool_size: 4194304 } } } }"
     )
-    assert get(build_config(ZenohOptions(config_file=f)), SHM_POOL) == 4194304
+    assert (
+        get(build_config(ZenohOptions(config_file=f), defaults=defaults), SHM_POOL_KEY) == 4194304
+    )
 
 
 def test_missing_or_broken_file_is_a_clear_error(tmp_path: Path) -> None:
