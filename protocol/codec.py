@@ -138,11 +138,41 @@ def _to_wire(value: object) -> object:
     raise TypeError(f"cannot encode {type(value).__name__}")
 
 
+#: byte strings at least this long are not copied into msgpack's growing buffer
+_BIN_BY_REFERENCE: Final[int] = 1 << 16
+
+
+def _pack(value: object, packer: msgpack.Packer, out: list[bytes]) -> None:
+    """Append the msgpack encoding of a plain value to ``out`` as chunks.
+
+    The bytes are those of ``msgpack.packb(value, use_bin_type=True, strict_types=True)``; a
+    large byte string is appended as itself after its bin header, so the message is copied
+    once (by the final join) instead of through a buffer that doubles as it grows — at N = 120
+    a step request is 26 MB and packb spent ≈ 18 ms on it.
+    """
+    if type(value) is dict:
+        out.append(packer.pack_map_header(len(value)))
+        for k, v in value.items():
+            out.append(packer.pack(k))
+            _pack(v, packer, out)
+    elif type(value) is list:
+        out.append(packer.pack_array_header(len(value)))
+        for v in value:
+            _pack(v, packer, out)
+    elif type(value) is bytes and len(value) >= _BIN_BY_REFERENCE:
+        out.append(b"\xc6" + len(value).to_bytes(4, "big"))  # bin 32: what packb writes here
+        out.append(value)
+    else:
+        out.append(packer.pack(value))
+
+
 def encode(msg: Message, *, max_size: int | None = None) -> bytes:
     """The canonical msgpack bytes of a message (OVERSIZE if it exceeds its limit)."""
     if not isinstance(msg, WireModel) or type(msg) not in MESSAGE_CLASSES.values():
         raise TypeError(f"not a protocol message: {type(msg).__name__}")
-    data: bytes = msgpack.packb(_to_wire(msg), use_bin_type=True, strict_types=True)
+    chunks: list[bytes] = []
+    _pack(_to_wire(msg), msgpack.Packer(use_bin_type=True, strict_types=True), chunks)
+    data = b"".join(chunks)
     limit = max_size if max_size is not None else SIZE_LIMITS[msg.type]
     if len(data) > limit:
         raise ProtocolError(

@@ -741,3 +741,29 @@ def test_every_error_code_round_trips() -> None:
     for code in ErrorCode:
         msg = ErrorMessage(code=code, message=code.value.lower(), seq=1, agent_id=0)
         assert decode(encode(msg), ErrorMessage).code is code
+
+
+@pytest.mark.parametrize("ps", ["paper", "paper-N30", "fast@N30"])
+def test_encoding_is_msgpacks_own_byte_for_byte_with_large_blocks(ps: str) -> None:
+    # Large bins are appended by reference (no growing-buffer copies); the bytes must still be
+    # exactly msgpack.packb's, for blocks below and above that threshold.
+    from protocol.codec import _BIN_BY_REFERENCE, _to_wire
+
+    keys = EvalKeys(
+        **{
+            k: random_block(ps, "enc2", (), 7 + i)
+            for i, k in enumerate(("c1", "c2", "one", "gain"))
+        }
+    )
+    reg = Register(
+        agent_id=0,
+        param_set=ps,
+        key_set_id=key_set_id(keys),
+        eval_keys=keys,
+        edges=[EdgeSpec(edge="1-2", estimating=True)],
+    )
+    data = encode(reg)
+    assert data == msgpack.packb(_to_wire(reg), use_bin_type=True, strict_types=True)
+    assert decode(data, Register) == reg
+    big = len(keys.c1.data) >= _BIN_BY_REFERENCE
+    assert big == (ps != "paper")  # both paths are exercised

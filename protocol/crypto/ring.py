@@ -1021,14 +1021,15 @@ class LimbRing(Ring):
         n_ct = flat.shape[0]
         dmax = max(int(flat.max()), -int(flat.min())) if flat.size else 0
         u = np.ascontiguousarray(m if m.dtype == np.uint16 else m.astype(np.uint16))
-        # Two limbs per float halve the conversions, while Σ d·word still fits int64.
-        if K % 2 == 0 and rows * dmax * _WORD_MASK < 1 << 62:
+        # Two limbs per float halve the conversions, while Σ d·word still fits int64 and
+        # one-bit digit pieces keep the float sums exact.
+        if K % 2 == 0 and rows * dmax * _WORD_MASK < 1 << 62 and rows * 2 * _WORD_MASK < _EXACT:
             width, vmax = K // 2, _WORD_MASK
             src = u.view(np.uint32).reshape(rows, cols * width)
         else:
             width, vmax = K, LIMB_MASK
             src = u.reshape(rows, cols * K)
-            if rows * dmax * vmax >= 1 << 62:
+            if rows * dmax * vmax >= 1 << 62 or rows * 2 * vmax >= _EXACT:
                 raise ParameterError(f"×_C with digits up to {dmax} over {rows} rows overflows")
         # Digit pieces of b bits (top one signed) keep every partial sum below 2^53.
         b = 1
