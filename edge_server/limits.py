@@ -9,9 +9,6 @@
   arena keeps the space of the largest buffer it ever held; zenoh reassembles in whichever of
   its threads is running. Capping the arenas caps that retention at a couple of maximum-size
   messages (measured in tests/test_fuzz_edge.py; see docs/reliability.md).
-* Within that cap, freed buffers below 64 MiB stay in the heap (glibc's mmap and trim
-  thresholds): a step at N = 120 is 26 MB and was page-faulted anew on every request. The fuzz
-  test measured the same memory growth with and without it.
 
     >>> EDGE_RX_MAX_MESSAGE_BYTES > 64 * 1024 * 1024
     True
@@ -33,21 +30,19 @@ EDGE_ZENOH_DEFAULTS: Final[dict[str, Any]] = {
 }
 # malloc arenas of the edge process (glibc's M_ARENA_MAX; its default is 8 per core).
 MALLOC_ARENAS: Final[int] = 2
-# Freed buffers up to one protocol message stay in the heap for the next request (a 26 MB
-# step page-faulted its copies again every time), but at most this much free heap is kept.
-EDGE_MMAP_THRESHOLD: Final[int] = 64 * _MiB
-EDGE_TRIM_THRESHOLD: Final[int] = 64 * _MiB
 M_ARENA_MAX: Final[int] = -8  # from glibc's malloc.h
 
 
 def cap_malloc_arenas(arenas: int = MALLOC_ARENAS) -> bool:
-    """Limit glibc's malloc arenas and heap retention (call before zenoh starts its threads).
+    """Limit glibc's malloc arenas (call before zenoh starts its threads); False elsewhere.
 
-    False where glibc's mallopt is missing or refused a setting.
+    The edge deliberately does not keep freed buffers in its heap as agents do
+    (``heform/malloc.py``): it made a 26 MB N = 120 step cheaper (p99 81–111 → 62–77 ms in
+    ``heform bench scale``), but raised the fuzz test's memory growth to 188 MiB in one run,
+    above its 162 MiB bound.
     """
-    from heform.malloc import mallopt, retain_freed_buffers
+    from heform.malloc import mallopt
 
     ok = mallopt(M_ARENA_MAX, arenas)
-    ok = retain_freed_buffers(EDGE_MMAP_THRESHOLD, EDGE_TRIM_THRESHOLD) and ok
     log.debug("malloc arenas capped at %d: %s", arenas, ok)
     return ok

@@ -5,8 +5,8 @@ buffers (fresh Enc2 masks, their A-parts and candidates). glibc serves buffers a
 threshold with fresh ``mmap`` pages and returns them on free, so every step page-faults the
 same megabytes again: measured ≈ 20 ms of an 85 ms fresh step (``heform reproduce keylength``
 sampling, paper-N120). Raising the mmap and trim thresholds keeps freed buffers in the heap for
-the next step. The edge uses smaller thresholds (64 MiB, one protocol message) beside its
-arena cap (``edge_server/limits.py``), because it holds hostile input.
+the next step. The edge does not call this: it holds hostile input and caps its malloc arenas
+instead (``edge_server/limits.py``, where the measured trade is written down).
 
     >>> isinstance(retain_freed_buffers(), bool)
     True

@@ -23,5 +23,5 @@ def test_only_encrypting_commands_tune_malloc() -> None:
     from heform.cli import COMMANDS, ENCRYPTING
 
     assert ENCRYPTING.issubset(COMMANDS)
-    # The edge holds hostile input: it sets its own, smaller limits (edge_server/limits.py).
+    # The edge holds hostile input and caps its arenas instead (edge_server/limits.py).
     assert "edge" not in ENCRYPTING and "router" not in ENCRYPTING
