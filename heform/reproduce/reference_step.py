@@ -203,7 +203,7 @@ def side_by_side(
     """Step the fast path and the reference on the same measurements; compare every integer.
 
     The first ``warmup`` steps are compared but not timed: the fast path converts its evaluation
-    keys to float64 views on first use, a one-off cost that is not a step's cost.
+    keys once (packed on their first step), a one-off cost that is not a step's cost.
 
     The fast path's integers are the exact products it expects (``StepPrivate``), and its own
     decryptions are checked against them (``decrypt_errors``); the reference's decryptions must
