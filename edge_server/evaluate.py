@@ -24,11 +24,6 @@ def _stack(ctx: Context, cts: Sequence[Ciphertext]) -> Ciphertext:
     return Ciphertext(ctx.params, np.stack([c.data for c in cts]))
 
 
-def mult_shared(ctx: Context, m: Enc2Ciphertext, c: Ciphertext) -> Ciphertext:
-    """×_C of one Enc2 multiplier (message shape ()) with every ciphertext of a batch."""
-    return ctx.mult_shared(m, c)
-
-
 def _check_shapes(e: EdgeInput) -> None:
     """Every operand has the message shape its place in the dataflow requires."""
     want = {"z": (e.z.shape, (2,)), "z_inv": (e.z_inv.shape, ()), "e": (e.e.shape, ())}

@@ -7,7 +7,7 @@ import inspect
 import numpy as np
 import pytest
 
-from edge_server.evaluate import evaluate_step, mult_shared
+from edge_server.evaluate import evaluate_step
 from protocol.control.dataflow import EdgeInput, EstimatorInput, EvalKeys
 from protocol.crypto.errors import CiphertextShapeError
 from protocol.crypto.lwe import Context
@@ -90,7 +90,7 @@ def test_no_edges_no_work() -> None:
 def test_shared_multiplier_must_be_scalar() -> None:
     ctx, rng, sk, _ = _setup("paper")
     with pytest.raises(CiphertextShapeError, match="one integer"):
-        mult_shared(ctx, ctx.enc2(sk, [1, 2], rng), ctx.enc(sk, [1, 2], rng))
+        ctx.mult_shared(ctx.enc2(sk, [1, 2], rng), ctx.enc(sk, [1, 2], rng))
 
 
 def test_operands_of_the_wrong_message_shape_are_refused() -> None:

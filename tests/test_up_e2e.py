@@ -153,3 +153,14 @@ def test_real_time_paper_triangle_runs_on_the_wall_clock() -> None:
     assert out["missed_deadlines"] == sum(a["missed_deadlines"] for a in out["agents"])
     assert out["decrypt_errors"] == 0
     assert_gone(r.stderr, port)
+
+
+def test_an_unwritable_trace_path_is_refused_before_the_run(tmp_path: Path) -> None:
+    # A directory, and a file below a regular file: refused at once, nothing started.
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    for bad in (tmp_path, blocker / "trace.json"):
+        r, port = up("--lockstep", "--duration", "1", "--trace-out", str(bad), timeout=60)
+        assert r.returncode == 2, r.stderr
+        assert "cannot write the trace" in r.stderr and "started" not in r.stderr
+        assert not port_accepting("127.0.0.1", port)

@@ -15,6 +15,7 @@ import argparse
 import contextlib
 import json
 import logging
+import os
 import shutil
 import sys
 import tempfile
@@ -292,6 +293,17 @@ def _tail(path: Path, lines: int = LOG_TAIL_LINES) -> str:
         return "(no log)"
 
 
+def _writable(path: Path) -> bool:
+    """``path`` can be created or overwritten as a file (checked before a run, not after)."""
+    if path.is_dir():
+        return False
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return False
+    return os.access(path.parent, os.W_OK) and (not path.exists() or os.access(path, os.W_OK))
+
+
 def run(args: argparse.Namespace) -> int:
     """Start everything, wait for the run to end, stop everything, report."""
     from heform.rerun_sink import RerunModeError
@@ -325,6 +337,9 @@ def run(args: argparse.Namespace) -> int:
             " agents (one per robot)",
             file=sys.stderr,
         )
+        return EXIT_CONFIG
+    if args.trace_out is not None and not _writable(args.trace_out):
+        print(f"heform up: error: cannot write the trace to {args.trace_out}", file=sys.stderr)
         return EXIT_CONFIG
     if args.duration <= 0:
         print("heform up: error: --duration must be positive", file=sys.stderr)
@@ -532,7 +547,6 @@ def _finish(
     )
     if args.trace_out is not None:
         trace = merge_trace(state, agents, scenario.graph.edge_labels, args.ts)
-        args.trace_out.parent.mkdir(parents=True, exist_ok=True)
         args.trace_out.write_text(json.dumps(trace))
         sup.say(f"per-step trace ({trace['steps']} steps) in {args.trace_out}")
     if args.json:

@@ -41,6 +41,11 @@ if TYPE_CHECKING:
 I64 = npt.NDArray[np.int64]
 
 
+def _limb_axes(data: Elems) -> int:
+    """1 for limb arrays (int64, or uint16 storage: a trailing limb axis), 0 for uint64."""
+    return 0 if data.dtype == np.uint64 else 1
+
+
 @dataclass(frozen=True, eq=False)
 class SecretKey:
     """sk ∈ Z_q^N (or a small vector for ternary/Gaussian secrets). Never leaves its agent."""
@@ -78,7 +83,7 @@ class Ciphertext:
 
     @property
     def _extra(self) -> int:
-        return 1 if self.data.dtype == np.int64 else 0
+        return _limb_axes(self.data)
 
 
 @dataclass(frozen=True, eq=False)
@@ -91,9 +96,7 @@ class Enc2Ciphertext:
     @property
     def shape(self) -> tuple[int, ...]:
         """Message shape (the leading axes)."""
-        # limb arrays (int64, or uint16 storage) carry a trailing limb axis; uint64 does not
-        extra = 0 if self.data.dtype == np.uint64 else 1
-        return tuple(self.data.shape[: len(self.data.shape) - extra - 2])
+        return tuple(self.data.shape[: len(self.data.shape) - _limb_axes(self.data) - 2])
 
     @cached_property
     def _forms(self) -> dict[tuple[str, int], object]:

@@ -89,6 +89,30 @@ def _rows_matmul(src: npt.NDArray, mat: F64) -> F64:
     return out
 
 
+def _digit_pieces(flat: I64, bits: int, dmax: int) -> F64:
+    """Digits (..., R) as pieces (..., P, R) of ``bits`` bits, the top one signed: |piece| < 2^bits.
+
+    Products with pieces keep every partial sum of a ×_C below 2^53 (exact in float64);
+    :func:`_join_pieces` undoes the split on the integer results.
+    """
+    n_pieces = 1
+    while dmax >> (bits * n_pieces):
+        n_pieces += 1
+    x = np.empty((*flat.shape[:-1], n_pieces, flat.shape[-1]), dtype=np.float64)
+    for i in range(n_pieces - 1):
+        x[..., i, :] = (flat >> (bits * i)) & ((1 << bits) - 1)
+    x[..., -1, :] = flat >> (bits * (n_pieces - 1))
+    return x
+
+
+def _join_pieces(r: I64, bits: int) -> I64:
+    """Σ_i r[..., i, :] · 2^(bits·i): per-piece products (..., P, W) back to one (..., W)."""
+    w = r[..., 0, :]
+    for i in range(1, r.shape[-2]):
+        w += r[..., i, :] << (bits * i)
+    return w
+
+
 def _carry(x: I64) -> I64:
     """Carry-propagate in place: every limb but the last into [0, 2^16), the last keeps sign."""
     for t in range(x.shape[-1] - 1):
@@ -1035,13 +1059,8 @@ class LimbRing(Ring):
         b = 1
         while rows * (1 << (b + 1)) * vmax < _EXACT:
             b += 1
-        n_pieces = 1
-        while dmax >> (b * n_pieces):
-            n_pieces += 1
-        x = np.empty((n_ct, n_pieces, rows), dtype=np.float64)
-        for i in range(n_pieces - 1):
-            x[:, i, :] = (flat >> (b * i)) & ((1 << b) - 1)
-        x[:, -1, :] = flat >> (b * (n_pieces - 1))
+        x = _digit_pieces(flat, b, dmax)
+        n_pieces = x.shape[1]
         xs = x.reshape(n_ct * n_pieces, rows)
         # The matrix is read once, converted to float64 a cache-sized row block at a time.
         span = cols * width
@@ -1055,12 +1074,9 @@ class LimbRing(Ring):
             np.copyto(f, src[s:e], casting="unsafe")
             np.matmul(xs[:, s:e], f, out=tmp)
             acc += tmp
-        ri = acc.astype(np.int64).reshape(n_ct, n_pieces, span)
-        w = ri[:, 0, :]
-        for i in range(1, n_pieces):
-            w += ri[:, i, :] << (b * i)
+        w = _join_pieces(acc.astype(np.int64).reshape(n_ct, n_pieces, span), b)
         bits = (rows * max(dmax, 1) * vmax).bit_length() + 1
-        if width == K // 2 and K % 2 == 0 and vmax == _WORD_MASK:
+        if vmax == _WORD_MASK:
             out = self._from_words32(w.reshape(n_ct, cols, width), bits)
         else:
             out = self._reduce(w.reshape(n_ct, cols, K), bits)
@@ -1126,18 +1142,8 @@ class LimbRing(Ring):
             digit_major = np.swapaxes(d, -1, -2).reshape((*lead, rows))
             return self.combine(digit_major, packed.data)
         # Pieces of b bits (top one signed) keep each product's partial sums below 2^53.
-        n_pieces = 1
-        while dmax >> (b * n_pieces):
-            n_pieces += 1
-        x = np.empty((*lead, n_pieces, rows), dtype=np.float64)
-        for i in range(n_pieces - 1):
-            x[..., i, :] = (flat >> (b * i)) & ((1 << b) - 1)
-        x[..., -1, :] = flat >> (b * (n_pieces - 1))
-        ri = self._packed_product(x, packed)
-        w = ri[..., 0, :]
-        for i in range(1, n_pieces):
-            w += ri[..., i, :] << (b * i)
-        w = w.reshape(-1, cols, self.K32)
+        ri = self._packed_product(_digit_pieces(flat, b, dmax), packed)
+        w = _join_pieces(ri, b).reshape(-1, cols, self.K32)
         bits = (rows * dmax * _WORD_MASK).bit_length() + 1
         return self._from_words32(w, bits).reshape((*lead, cols, self.K))
 
