@@ -35,6 +35,7 @@ from edge_server.replicas import ReplicaSet
 from protocol import keys as K
 from protocol.codec import decode, encode, error_reply
 from protocol.control import dataflow as df
+from protocol.crypto import kernels
 from protocol.messages import (
     EVAL_KEY_ORDER,
     EdgeOutput,
@@ -215,6 +216,7 @@ def _process_main(conn: Any, edge_id: str, cache_size: int) -> None:
     # The parent handles SIGINT/SIGTERM and stops workers through the pipe.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    kernels.warm_up()
     keys: OrderedDict[str, tuple[df.EvalKeys, str]] = OrderedDict()
     while True:
         try:
@@ -392,6 +394,8 @@ class EdgeDaemon:
     def start(self) -> None:
         """Workers first, then intake, then the liveliness token (ready means ready)."""
         cfg = self.config
+        # Compile or load the ×_C kernels now: the first agent's first step should not pay.
+        kernels.warm_up()
         for i in range(cfg.workers):
             worker: InlineWorker | ProcessWorker = (
                 ProcessWorker(cfg.edge_id, cfg.cache_size)

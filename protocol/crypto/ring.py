@@ -27,6 +27,7 @@ from typing import Final
 import numpy as np
 import numpy.typing as npt
 
+from protocol.crypto import kernels
 from protocol.crypto.errors import ModulusRangeError, ParameterError
 from protocol.crypto.rng import CryptoRng
 
@@ -970,10 +971,12 @@ class LimbRing(Ring):
     def _digits_longdiv(v: I64, bound: int, base: int, count: int) -> I64:
         """Digits 0..count−2 of v (M, T; v <= bound) in base B, and floor(v / B^(count−1))."""
         rows = v.shape[0]
-        d = np.empty((rows, count), dtype=np.int64)
         c_max = max(1, int(47 / math.log2(base)))
         while base**c_max >= 1 << 47:  # chunk·2^16 stays below 2^63
             c_max -= 1
+        if kernels.enabled() and base < 1 << 47:
+            return kernels.digits_longdiv(v, base, count, c_max)
+        d = np.empty((rows, count), dtype=np.int64)
         pos, need = 0, count - 1
         while need > 0 and bound >= 1 << 62:
             c = min(c_max, need)
@@ -1045,6 +1048,13 @@ class LimbRing(Ring):
         n_ct = flat.shape[0]
         dmax = max(int(flat.max()), -int(flat.min())) if flat.size else 0
         u = np.ascontiguousarray(m if m.dtype == np.uint16 else m.astype(np.uint16))
+        if kernels.enabled():
+            # Limbs times digits where they lie: Σ d·limb < R·dmax·2^16 fits int64.
+            if rows * max(dmax, 1) * LIMB_MASK >= 1 << 62:
+                raise ParameterError(f"×_C with digits up to {dmax} over {rows} rows overflows")
+            w16 = kernels.limb_gemv(u.reshape(rows, cols * K), flat, dmax)
+            bits = (rows * max(dmax, 1) * LIMB_MASK).bit_length() + 1
+            return self._reduce(w16.reshape(n_ct, cols, K), bits).reshape((*lead, cols, K))
         # Two limbs per float halve the conversions, while Σ d·word still fits int64 and
         # one-bit digit pieces keep the float sums exact.
         if K % 2 == 0 and rows * dmax * _WORD_MASK < 1 << 62 and rows * 2 * _WORD_MASK < _EXACT:

@@ -1,0 +1,171 @@
+"""Compiled inner loops for the edge's hot path (numba), with the numpy forms as fallback.
+
+The edge reads every per-step Enc2 matrix once, and at N = 120 on the paper's modulus each is
+3025 × 121 entries of six 16-bit limbs (4.4 MB). numpy can only multiply it through float64
+BLAS after converting every limb (8.8 MB of float64 per matrix, ≈ 2 ms); a compiled loop
+multiplies the limbs where they lie, at the speed memory delivers them (≈ 0.5 ms), and
+releases the GIL so two edge workers evaluate two requests on two cores.
+
+Every kernel is exact integer arithmetic on int64 whose bounds the caller checks, so it
+returns bit for bit what the numpy form returns (tests/test_kernels.py runs both on the same
+inputs). ``HEFORM_KERNELS=numpy`` turns the kernels off (for comparisons and for hosts where
+numba is missing or broken); :func:`enabled` says which path runs.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Callable
+from typing import Any, Final
+
+import numpy as np
+import numpy.typing as npt
+
+log = logging.getLogger("heform.kernels")
+
+ENV_VAR: Final[str] = "HEFORM_KERNELS"
+_INT32_SUM: Final[int] = (1 << 31) - 1
+_LIMB_MAX: Final[int] = (1 << 16) - 1
+
+_state: dict[str, Any] = {}
+
+
+def enabled() -> bool:
+    """Whether the compiled kernels are used (numba importable and not turned off)."""
+    if "on" not in _state:
+        _state["on"] = _load()
+    return bool(_state["on"])
+
+
+def set_enabled(on: bool) -> bool:
+    """Use (True) or bypass (False) the kernels; returns the previous setting (for tests)."""
+    before = enabled()
+    _state["on"] = bool(on) and _load()
+    return before
+
+
+def _load() -> bool:
+    if os.environ.get(ENV_VAR, "").strip().lower() in ("numpy", "off", "0", "no"):
+        return False
+    if "kernels" in _state:
+        return _state["kernels"] is not None
+    try:
+        _state["kernels"] = _compile()
+    except Exception as exc:  # a missing or broken numba is a slower edge, not a failure
+        log.warning("compiled kernels unavailable, using numpy: %s", exc)
+        _state["kernels"] = None
+    return _state["kernels"] is not None
+
+
+def _compile() -> dict[str, Callable[..., Any]]:
+    """The jitted functions (compiled on first call, cached on disk by numba)."""
+    from numba import njit
+
+    jit = njit(cache=True, nogil=True, boundscheck=False)
+
+    @jit
+    def limb_gemv(m: Any, d: Any, out: Any, block: int) -> None:  # pragma: no cover - compiled
+        # out[j, s] += Σ_r d[j, r]·m[r, s], one read of each row of m for all ciphertexts.
+        # With block > 0 the sums run in int32 (twice the SIMD lanes of int64) over blocks of
+        # rows short enough that |Σ| < block·max|d|·2^16 < 2^31, then flush into int64.
+        rows, span = m.shape
+        n = d.shape[0]
+        if block <= 0:
+            for r in range(rows):
+                for j in range(n):
+                    dj = d[j, r]
+                    if dj != 0:
+                        o = out[j]
+                        for s in range(span):
+                            o[s] += dj * np.int64(m[r, s])
+            return
+        acc = np.empty((n, span), dtype=np.int32)
+        for r0 in range(0, rows, block):
+            r1 = min(rows, r0 + block)
+            acc[:] = 0
+            for r in range(r0, r1):
+                for j in range(n):
+                    dj = np.int32(d[j, r])
+                    a = acc[j]
+                    for s in range(span):
+                        a[s] += dj * np.int32(m[r, s])
+            for j in range(n):
+                for s in range(span):
+                    out[j, s] += acc[j, s]
+
+    @jit
+    def digits_longdiv(v: Any, base: int, count: int, c_max: int) -> Any:  # pragma: no cover
+        # Per row: count−1 digits of v in base B and the quotient above them, exactly.
+        rows, T = v.shape
+        d = np.empty((rows, count), dtype=np.int64)
+        for i in range(rows):
+            pos = 0
+            need = count - 1
+            top = T - 1
+            while top > 0 and v[i, top] == 0:
+                top -= 1
+            # Long division by B^c over 16-bit limbs while the value may not fit in 62 bits.
+            while need > 0 and (top > 3 or (top == 3 and v[i, 3] >= 1 << 14)):
+                c = min(c_max, need)
+                chunk = np.int64(1)
+                for _ in range(c):
+                    chunk *= base
+                r = np.int64(0)
+                for t in range(top, -1, -1):
+                    cur = (r << 16) + v[i, t]
+                    v[i, t] = cur // chunk
+                    r = cur % chunk
+                for k in range(c):
+                    d[i, pos + k] = r % base
+                    r //= base
+                pos += c
+                need -= c
+                while top > 0 and v[i, top] == 0:
+                    top -= 1
+            val = np.int64(0)
+            for t in range(top + 1):
+                val += v[i, t] << (16 * t)
+            while need > 0:
+                d[i, pos] = val % base
+                val //= base
+                pos += 1
+                need -= 1
+            d[i, count - 1] = val
+        return d
+
+    return {"limb_gemv": limb_gemv, "digits_longdiv": digits_longdiv}
+
+
+def _kernel(name: str) -> Callable[..., Any]:
+    return _state["kernels"][name]  # type: ignore[no-any-return]
+
+
+def limb_gemv(
+    m: npt.NDArray[np.uint16], d: npt.NDArray[np.int64], dmax: int
+) -> npt.NDArray[np.int64]:
+    """Σ_r d[j, r]·m[r, :] as int64 (n, S) for limbs m (R, S), |d| <= dmax.
+
+    The caller bounds R·dmax·2^16 below 2^62 (the int64 sums).
+    """
+    out = np.zeros((d.shape[0], m.shape[1]), dtype=np.int64)
+    block = _INT32_SUM // (max(dmax, 1) * _LIMB_MAX)  # 0: a single product overflows int32
+    _kernel("limb_gemv")(m, np.ascontiguousarray(d, dtype=np.int64), out, block)
+    return out
+
+
+def digits_longdiv(v: npt.NDArray[np.int64], base: int, count: int, c_max: int) -> npt.NDArray:
+    """Digits 0..count−2 of each row of limbs v (M, T) in base B and the quotient above them."""
+    return _kernel("digits_longdiv")(np.ascontiguousarray(v), base, count, c_max)  # type: ignore[no-any-return]
+
+
+def warm_up() -> bool:
+    """Compile (or load from numba's cache) every kernel now, not on the first request."""
+    if not enabled():
+        return False
+    u = np.zeros((2, 6), dtype=np.uint16)
+    for m in (u, u.copy()):
+        m.flags.writeable = m is u  # wire views are read-only: a specialisation of their own
+        limb_gemv(m, np.ones((1, 2), dtype=np.int64), 1)
+    digits_longdiv(np.zeros((1, 7), dtype=np.int64), 10, 25, 14)
+    return True

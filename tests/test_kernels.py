@@ -1,0 +1,152 @@
+"""protocol/crypto/kernels.py: the compiled loops return bit for bit what numpy returns."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from collections.abc import Iterator
+from typing import Final
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from protocol.crypto import kernels
+from protocol.crypto.ring import LimbRing
+
+PROPERTY: Final = settings(
+    max_examples=25,
+    deadline=None,
+    # restore_kernels only has to act once, after the last example
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
+)
+#: the paper's moduli and a few the kernels must not special-case (odd, 2^96, 2^128)
+MODULI: Final = [10**24, 10**25, 3 * 10**20 + 7, 2**96, 2**128 - 159]
+
+pytestmark = pytest.mark.skipif(not kernels.enabled(), reason="numba kernels unavailable here")
+
+
+@pytest.fixture
+def restore_kernels() -> Iterator[None]:
+    """Tests switch the kernels off and on; leave the process as it was."""
+    before = kernels.enabled()
+    yield
+    kernels.set_enabled(before)
+
+
+def both_paths(fn):  # type: ignore[no-untyped-def]
+    """fn() with the kernels off and on."""
+    kernels.set_enabled(False)
+    off = fn()
+    kernels.set_enabled(True)
+    on = fn()
+    return off, on
+
+
+def n_digits(q: int, base: int) -> int:
+    """The smallest l with base^l >= q."""
+    length, power = 1, base
+    while power < q:
+        power *= base
+        length += 1
+    return length
+
+
+@pytest.mark.parametrize("dmax", [1, 9, 5_000, 32_767, 32_768, 2**20])
+def test_limb_gemv_is_the_integer_product(dmax: int) -> None:
+    # int32 row blocks below 2^31, and the int64 loop once one product would overflow int32.
+    rng = np.random.default_rng(dmax)
+    rows, span = 1000, 37
+    m = rng.integers(0, 1 << 16, size=(rows, span), dtype=np.uint16)
+    d = rng.integers(-dmax, dmax + 1, size=(3, rows), dtype=np.int64)
+    d[:, :4] = [dmax, -dmax, 0, dmax]  # the extremes are present
+    want = d @ m.astype(np.int64)
+    np.testing.assert_array_equal(kernels.limb_gemv(m, d, dmax), want)
+
+
+def test_limb_gemv_reads_read_only_and_unaligned_views() -> None:
+    # Wire blocks are views of received bytes: read-only, at any offset.
+    rng = np.random.default_rng(7)
+    m = rng.integers(0, 1 << 16, size=(50, 12), dtype=np.uint16)
+    raw = b"\x00" + m.tobytes()
+    view = np.frombuffer(raw, dtype="<u2", offset=1).reshape(50, 12)
+    assert not view.flags.writeable and not view.flags.aligned
+    d = rng.integers(-9, 10, size=(2, 50), dtype=np.int64)
+    np.testing.assert_array_equal(kernels.limb_gemv(view, d, 9), d @ m.astype(np.int64))
+
+
+@PROPERTY
+@given(st.data(), st.sampled_from(MODULI), st.sampled_from([3, 7, 10, 1000, 10**6]))
+def test_digits_match_the_numpy_path(
+    restore_kernels: None, data: st.DataObject, q: int, base: int
+) -> None:
+    ring = LimbRing(q)
+    vals = data.draw(
+        st.lists(
+            st.one_of(st.integers(0, q - 1), st.sampled_from([0, 1, q // 2, q - 2, q - 1])),
+            min_size=1,
+            max_size=20,
+        )
+    )
+    balanced = data.draw(st.booleans())
+    count = n_digits(q, base) + data.draw(st.sampled_from([0, 1]))
+    x = ring.from_ints(vals)
+    off, on = both_paths(lambda: ring.digits(x, base, count, balanced))
+    np.testing.assert_array_equal(on, off)
+    for row, v in zip(on.tolist(), vals, strict=True):
+        assert sum(dg * base**i for i, dg in enumerate(row)) % q == v
+
+
+@PROPERTY
+@given(st.data(), st.sampled_from(MODULI), st.sampled_from([2, 10, 2**16]), st.booleans())
+def test_one_pass_mult_matches_the_numpy_path(
+    restore_kernels: None, data: st.DataObject, q: int, base: int, balanced: bool
+) -> None:
+    ring = LimbRing(q)
+    cols = data.draw(st.integers(1, 6))
+    batch = data.draw(st.integers(1, 3))
+    length = n_digits(q, base)
+    ent = st.one_of(st.integers(0, q - 1), st.sampled_from([0, 1, q - 1]))
+    m = [data.draw(st.lists(ent, min_size=cols, max_size=cols)) for _ in range(length * cols)]
+    cs = [data.draw(st.lists(ent, min_size=cols, max_size=cols)) for _ in range(batch)]
+    xm, xc = ring.compact(ring.from_ints(m)), ring.from_ints(cs)
+    off, on = both_paths(lambda: ring.mult_cold(xc, base, length, balanced, xm))
+    np.testing.assert_array_equal(on, off)
+
+
+def test_paper_sized_mult_is_exact(restore_kernels: None) -> None:
+    # One Enc2-shaped matrix at the paper's modulus and base (3025 × 121 at N = 120; here
+    # N = 30 to stay quick): both paths agree and equal Python ints on sampled columns.
+    q, base, cols = 10**25, 10, 31
+    ring = LimbRing(q)
+    length = n_digits(q, base)
+    rng = np.random.default_rng(1)
+    m = [[int(v) % q for v in rng.integers(0, 2**62, size=cols)] for _ in range(length * cols)]
+    c = [[int(v) % q for v in rng.integers(0, 2**62, size=cols)]]
+    xm, xc = ring.compact(ring.from_ints(m)), ring.from_ints(c)
+    off, on = both_paths(lambda: ring.mult_cold(xc, base, length, False, xm))
+    np.testing.assert_array_equal(on, off)
+    digits = [[(v // base**i) % base for i in range(length)] for v in c[0]]
+    d_major = [digits[j][i] for i in range(length) for j in range(cols)]
+    for k in (0, cols // 2, cols - 1):
+        want = sum(d_major[r] * m[r][k] for r in range(length * cols)) % q
+        assert int(ring.to_ints(on[0, k])) == want
+
+
+def test_env_var_turns_the_kernels_off() -> None:
+    code = "from protocol.crypto import kernels; print(kernels.enabled(), kernels.warm_up())"
+    env = {**os.environ, kernels.ENV_VAR: "numpy"}
+    out = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["False", "False"]
+
+
+def test_set_enabled_reports_the_previous_setting(restore_kernels: None) -> None:
+    assert kernels.set_enabled(False) is True
+    assert kernels.enabled() is False
+    assert kernels.set_enabled(True) is False
+    assert kernels.enabled() is True
