@@ -41,6 +41,7 @@ from protocol.messages import (
     ErrorMessage,
     Message,
 )
+from protocol.unpack import Limits, UnpackError, unpack
 from protocol.wire import PROTOCOL_VERSION, ErrorCode, ProtocolError, WireModel
 
 __all__ = [
@@ -125,6 +126,8 @@ def _to_wire(value: object) -> object:
         return [_to_wire(v) for v in value]
     if value is None or type(value) in (bool, int, float, str, bytes):
         return value
+    if type(value) is memoryview and len(value) >= _BIN_BY_REFERENCE:
+        return value  # a decoded message's large bin: packed by reference, not copied
     if isinstance(value, bool):
         return bool(value)
     if isinstance(value, int):
@@ -159,9 +162,9 @@ def _pack(value: object, packer: msgpack.Packer, out: list[bytes]) -> None:
         out.append(packer.pack_array_header(len(value)))
         for v in value:
             _pack(v, packer, out)
-    elif type(value) is bytes and len(value) >= _BIN_BY_REFERENCE:
+    elif type(value) in (bytes, memoryview) and len(value) >= _BIN_BY_REFERENCE:  # type: ignore[arg-type]
         out.append(b"\xc6" + len(value).to_bytes(4, "big"))  # bin 32: what packb writes here
-        out.append(value)
+        out.append(value)  # type: ignore[arg-type]
     else:
         out.append(packer.pack(value))
 
@@ -185,6 +188,17 @@ def encode(msg: Message, *, max_size: int | None = None) -> bytes:
 
 
 # -- decoding -------------------------------------------------------------------------------
+def _limits(max_bin_len: int) -> Limits:
+    """msgpack.unpackb's bounds below, for the zero-copy reader."""
+    return Limits(
+        max_bin_len=max_bin_len,
+        max_str_len=MAX_STR_BYTES,
+        max_array_len=MAX_ARRAY_LEN,
+        max_map_len=MAX_MAP_LEN,
+        max_depth=MAX_DEPTH,
+    )
+
+
 def _check_structure(obj: object) -> None:
     """Bounded nesting and text-only map keys (iteratively: no recursion on hostile input)."""
     stack: list[tuple[object, int]] = [(obj, 1)]
@@ -280,17 +294,24 @@ def decode(
     if size > limit:
         raise ProtocolError(ErrorCode.OVERSIZE, f"{size} bytes exceed the limit of {limit}")
     try:
-        obj = msgpack.unpackb(
-            data,
-            raw=False,
-            strict_map_key=True,
-            use_list=True,
-            max_bin_len=limit,
-            max_str_len=MAX_STR_BYTES,
-            max_array_len=MAX_ARRAY_LEN,
-            max_map_len=MAX_MAP_LEN,
-            max_ext_len=0,
-        )
+        if size >= _BIN_BY_REFERENCE and type(data) is bytes:
+            # Large messages carry large bins: read them as views of ``data`` (immutable), not
+            # copies.
+            obj = unpack(data, _limits(limit), view_from=_BIN_BY_REFERENCE)
+        else:
+            obj = msgpack.unpackb(
+                data,
+                raw=False,
+                strict_map_key=True,
+                use_list=True,
+                max_bin_len=limit,
+                max_str_len=MAX_STR_BYTES,
+                max_array_len=MAX_ARRAY_LEN,
+                max_map_len=MAX_MAP_LEN,
+                max_ext_len=0,
+            )
+    except UnpackError as exc:
+        raise ProtocolError(ErrorCode.MALFORMED, f"not a valid msgpack message: {exc}") from None
     except msgpack.ExtraData:
         raise ProtocolError(ErrorCode.MALFORMED, "trailing bytes after the message") from None
     except msgpack.StackError:

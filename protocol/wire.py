@@ -29,7 +29,16 @@ from collections.abc import Sequence
 from enum import StrEnum
 from typing import Annotated, Final, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, StrictBytes, StrictInt, ValidationInfo
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    StrictBytes,
+    StrictInt,
+    ValidationInfo,
+    ValidatorFunctionWrapHandler,
+    WrapValidator,
+)
 from pydantic import model_validator as _model_validator
 from pydantic_core import PydanticCustomError
 
@@ -206,6 +215,38 @@ def _all_required(schema: dict[str, object]) -> None:
         schema["required"] = list(props)
 
 
+def _bytes_or_wire_view(value: object, handler: ValidatorFunctionWrapHandler) -> object:
+    """bytes as StrictBytes validates them, or a read-only byte view the decoder handed out.
+
+    :func:`protocol.unpack.unpack` returns large bins as views of the received message (no
+    copy of a 26 MB step request); they are kept as they are. Anything else, including
+    writable views, goes through the strict bytes check (and its errors).
+    """
+    if (
+        type(value) is memoryview
+        and value.readonly
+        and value.format == "B"
+        and value.ndim == 1
+        and value.c_contiguous
+    ):
+        if value.nbytes > MAX_BLOCK_BYTES:
+            raise PydanticCustomError(
+                "bytes_too_long",
+                "Data should have at most {max_length} bytes",
+                {"max_length": MAX_BLOCK_BYTES},
+            )
+        return value
+    return handler(value)
+
+
+#: a ciphertext's entries: ``bytes``, or a read-only view of the received message
+BlockData = Annotated[
+    StrictBytes,
+    Field(max_length=MAX_BLOCK_BYTES, description="entries, row-major (msgpack bin)"),
+    WrapValidator(_bytes_or_wire_view),
+]
+
+
 class WireModel(BaseModel):
     """Base of every wire model: immutable, no unknown fields, every field present on the wire.
 
@@ -253,10 +294,7 @@ class CiphertextBlock(WireModel):
         tuple[Annotated[StrictInt, Field(ge=1, le=MAX_DIM)], ...],
         Field(max_length=MAX_RANK, description="message shape, e.g. [] or [2]"),
     ]
-    data: Annotated[
-        StrictBytes,
-        Field(max_length=MAX_BLOCK_BYTES, description="entries, row-major (msgpack bin)"),
-    ]
+    data: BlockData
 
     @_model_validator(mode="after")
     def _consistent(self, info: ValidationInfo) -> CiphertextBlock:

@@ -11,6 +11,7 @@ import msgpack
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from pydantic import ValidationError
 
 from protocol.codec import (
     MAX_DEPTH,
@@ -767,3 +768,54 @@ def test_encoding_is_msgpacks_own_byte_for_byte_with_large_blocks(ps: str) -> No
     assert decode(data, Register) == reg
     big = len(keys.c1.data) >= _BIN_BY_REFERENCE
     assert big == (ps != "paper")  # both paths are exercised
+
+
+def _large_register() -> Register:
+    keys = EvalKeys(
+        **{
+            k: random_block("paper-N30", "enc2", (), 3 + i)
+            for i, k in enumerate(("c1", "c2", "one", "gain"))
+        }
+    )
+    return Register(
+        agent_id=0,
+        param_set="paper-N30",
+        key_set_id=key_set_id(keys),
+        eval_keys=keys,
+        edges=[EdgeSpec(edge="1-2", estimating=True)],
+    )
+
+
+def test_large_messages_decode_to_views_of_the_received_bytes() -> None:
+    # A 26 MB step request is not copied again by the decoder: its blocks view the input.
+    reg = _large_register()
+    data = encode(reg)
+    back = decode(data, Register)
+    block = back.eval_keys.c1.data
+    assert isinstance(block, memoryview) and block.readonly and block.obj is data
+    assert back == reg and encode(back) == data  # equal, and re-encoded byte for byte
+    # a mutable buffer is copied (a view of it could change under the decoded message)
+    assert type(decode(bytearray(data), Register).eval_keys.c1.data) is bytes
+
+
+def test_writable_views_are_not_accepted_as_block_data() -> None:
+    reg = _large_register()
+    fields = reg.eval_keys.c1.model_dump()
+    fields["data"] = memoryview(bytearray(fields["data"]))
+    with pytest.raises(ValidationError):
+        CiphertextBlock(**fields)
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.data())
+def test_fuzz_mutated_large_messages(data: st.DataObject) -> None:
+    # The zero-copy reader serves messages of 64 KiB and more: hostile ones get typed errors.
+    base = bytearray(encode(_large_register()))
+    for _ in range(data.draw(st.integers(1, 4))):
+        pos = data.draw(st.one_of(st.integers(0, 400), st.integers(0, len(base) - 1)))
+        base[pos] = data.draw(st.integers(0, 255))
+    cut = data.draw(st.one_of(st.just(len(base)), st.integers(1 << 16, len(base))))
+    try:
+        decode(bytes(base[:cut]), Register)
+    except ProtocolError as exc:
+        assert exc.code is not ErrorCode.INTERNAL, exc
