@@ -76,6 +76,9 @@ LOCKSTEP_DEADLINE_MS: Final[float] = 5000.0
 REGISTER_FIRST_WAIT_S: Final[float] = 0.5
 REGISTER_MAX_WAIT_S: Final[float] = 4.0
 DEFAULT_REGISTER_TIMEOUT_S: Final[float] = 30.0
+# A step unanswered this long is published again (doubling), when the deadline leaves room
+# for it (lockstep's 5 s, not real time's 90 ms): no reply at all means it was lost.
+RESEND_AFTER_S: Final[float] = 1.0
 # Re-registrations + retries one step may cost before it counts as failed.
 MAX_STEP_ATTEMPTS: Final[int] = 3
 # Granularity of every wait: how fast SIGINT/SIGTERM is noticed at worst.
@@ -187,6 +190,7 @@ class _Mailbox:
     waiting: set[int] = field(default_factory=set)
     late: int = 0
     rejected: int = 0
+    resent: int = 0
 
 
 class EdgeClient:
@@ -312,10 +316,20 @@ class EdgeClient:
         *,
         until: float,
         stop: threading.Event | None = None,
+        resend_after: float | None = None,
     ) -> StepResult | ErrorMessage | None:
-        """Publish a step and wait until ``until`` (monotonic) for its result or error."""
+        """Publish a step and wait until ``until`` (monotonic) for its result or error.
+
+        With ``resend_after`` the same step (same seq) is published again after that many
+        seconds of silence, then after twice as long, and so on: a request lost in a replica
+        handover is answered by the new owner instead of costing the whole deadline. The edge
+        computes a seq once; DUPLICATE_SEQ for a re-sent seq only says it is under way.
+        """
         with self.box.cond:
             self.box.waiting.add(seq)
+        resent = 0
+        wait = resend_after
+        next_send = None if wait is None else time.monotonic() + wait
         try:
             self._step_pub.put(payload)
             with self.box.cond:
@@ -324,12 +338,22 @@ class EdgeClient:
                     if res is not None:
                         return res
                     err = self.box.errors.pop(seq, None)
-                    if err is not None:
+                    if err is not None and not (resent and err.code is ErrorCode.DUPLICATE_SEQ):
                         return err
-                    left = until - time.monotonic()
+                    now = time.monotonic()
+                    left = until - now
                     if left <= 0 or (stop is not None and stop.is_set()):
                         return None
-                    self.box.cond.wait(min(left, POLL_S))
+                    if next_send is not None and wait is not None and now >= next_send:
+                        resent += 1
+                        self.box.resent += 1
+                        log.info("seq %d: no reply after %.1f s; sending it again", seq, wait)
+                        self._step_pub.put(payload)
+                        wait *= 2
+                        next_send = now + wait
+                        continue
+                    step = left if next_send is None else min(left, next_send - now)
+                    self.box.cond.wait(min(step, POLL_S))
         finally:
             with self.box.cond:
                 self.box.waiting.discard(seq)
@@ -556,7 +580,10 @@ class AgentDaemon:
                 )
             )
             sent = time.perf_counter()
-            reply = self.edge.request(payload, seq, until=deadline, stop=self.stop)
+            resend = RESEND_AFTER_S if cfg.deadline_s >= 2 * RESEND_AFTER_S else None
+            reply = self.edge.request(
+                payload, seq, until=deadline, stop=self.stop, resend_after=resend
+            )
             if isinstance(reply, StepResult):
                 latency_ms = 1000.0 * (time.perf_counter() - sent)
                 result = reply
@@ -658,6 +685,7 @@ class AgentDaemon:
             "registrations": m.registrations,
             "edge_errors": dict(m.errors),
             "late_results": self.edge.box.late,
+            "resent_steps": self.edge.box.resent,
             "latency_ms_p50": percentile(lat, 50),
             "latency_ms_p99": percentile(lat, 99),
             "latency_ms_max": max(lat) if lat else None,

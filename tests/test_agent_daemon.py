@@ -181,6 +181,67 @@ def test_missed_deadline_holds_or_stops(
     assert fake.steps >= 1
 
 
+class LosesFirstCopyEdge(AckOnlyEdge):
+    """Drops the first copy of every step; answers the second with DUPLICATE_SEQ, then the result.
+
+    (The error first: what a busy edge says when the re-sent copy overtakes the original.)
+    """
+
+    def __init__(self, session: zenoh.Session, fleet: str) -> None:
+        self.keys: dict[str, object] = {}
+        self.copies: dict[int, int] = {}
+        super().__init__(session, fleet)
+
+    def _on_register(self, sample: zenoh.Sample) -> None:
+        from edge_server.daemon import eval_keys_from_wire
+
+        reg = decode(sample.payload.to_bytes(), Register)
+        self.keys[reg.key_set_id] = (eval_keys_from_wire(reg), reg.param_set)
+        super()._on_register(sample)
+
+    def _on_step(self, sample: zenoh.Sample) -> None:
+        from edge_server.daemon import compute_result
+        from protocol.messages import ErrorMessage, StepRequest
+        from protocol.wire import ErrorCode
+
+        req = decode(sample.payload.to_bytes(), StepRequest)
+        self.copies[req.seq] = self.copies.get(req.seq, 0) + 1
+        if self.copies[req.seq] != 2:
+            return
+        err = ErrorMessage(code=ErrorCode.DUPLICATE_SEQ, message="under way", seq=req.seq)
+        self.session.put(K.error_key(self.fleet, req.agent_id), encode(err))
+        keys, ps = self.keys[req.key_set_id]
+        result = compute_result(req, keys, ps, "fake")  # type: ignore[arg-type]
+        self.session.put(K.result_key(self.fleet, req.agent_id), encode(result))
+
+
+def test_a_lost_step_is_sent_again_within_a_long_deadline(session: zenoh.Session) -> None:
+    # Lockstep's 5 s deadline: a step lost on the way (a replica handover) is re-sent after
+    # RESEND_AFTER_S of silence and answered, instead of costing the deadline.
+    from agent_client.daemon import LOCKSTEP_DEADLINE_MS, RESEND_AFTER_S
+
+    fleet = "resend"
+    fake = LosesFirstCopyEdge(session, fleet)
+    cfg = AgentConfig(agent_id=0, fleet=fleet, lockstep=True, seed=1)
+    daemon = AgentDaemon(session, cfg)
+    try:
+        assert cfg.deadline_s == LOCKSTEP_DEADLINE_MS / 1000
+        daemon.register(timeout_s=10)
+        m = make_world(daemon.scenario).measure()[0]
+        t0 = time.perf_counter()
+        out = daemon.step(0, m, t0)
+        elapsed = time.perf_counter() - t0
+    finally:
+        daemon.close()
+        fake.close()
+    assert not out.missed and out.status == "ok"
+    assert RESEND_AFTER_S <= elapsed < RESEND_AFTER_S + 1.5
+    assert list(fake.copies.values()) == [2]  # one seq, sent twice, nothing else
+    assert daemon.edge.box.resent == 1
+    assert daemon.metrics.errors == {}  # the DUPLICATE_SEQ of the copy was not an error
+    assert daemon.agent.decrypt_errors == 0
+
+
 def test_register_without_an_edge_times_out(session: zenoh.Session) -> None:
     cfg = AgentConfig(agent_id=1, fleet="no-edge", register_timeout_s=1.0, seed=1)
     daemon = AgentDaemon(session, cfg)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 import random
 from collections.abc import Callable
@@ -770,7 +771,9 @@ def test_encoding_is_msgpacks_own_byte_for_byte_with_large_blocks(ps: str) -> No
     assert big == (ps != "paper")  # both paths are exercised
 
 
+@functools.cache
 def _large_register() -> Register:
+    """A Register of 64 KiB and more (paper-N30): decoded by the zero-copy reader."""
     keys = EvalKeys(
         **{
             k: random_block("paper-N30", "enc2", (), 3 + i)
