@@ -7,7 +7,7 @@ frame, optionally corrupted by seeded Gaussian noise and a constant range bias.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -80,8 +80,10 @@ class KinematicWorld:
         """Body orientations θ_i (copy)."""
         return self._theta.copy()
 
-    def measure(self) -> list[AgentMeasurement]:
-        """Each agent's view of its neighbours, in its own body frame."""
+    def measure(
+        self, each: Callable[[AgentMeasurement], None] | None = None
+    ) -> list[AgentMeasurement]:
+        """Each agent's view of its neighbours, in its own body frame (``each`` as it is ready)."""
         out = []
         for i in range(self.n_agents):
             rel = {}
@@ -89,6 +91,8 @@ class KinematicWorld:
                 r = self._rot[i].T @ (self._p[j] - self._p[i])
                 rel[j] = self._corrupt(i, r) if self.noise.active else r
             out.append(AgentMeasurement.from_mapping(i, rel))
+            if each is not None:
+                each(out[-1])
         return out
 
     def _corrupt(self, i: int, r: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:

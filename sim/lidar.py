@@ -82,12 +82,20 @@ def fit_circle_centre(points: npt.NDArray[np.float64], radius: float) -> npt.NDA
         return c
     for _ in range(FIT_ITERATIONS):
         diff = pts - c
-        dist = np.linalg.norm(diff, axis=1)
+        dist = np.hypot(diff[:, 0], diff[:, 1])
         resid = dist - radius
-        jac = -diff / dist[:, None]
-        step, *_ = np.linalg.lstsq(jac, -resid, rcond=None)
+        jx, jy = -diff[:, 0] / dist, -diff[:, 1] / dist
+        # Gauss–Newton step from the 2×2 normal equations (hits span a visible arc, so JᵀJ is
+        # well conditioned; lstsq where it is not): a tenth of lstsq's cost per iteration.
+        a, b, d = float(jx @ jx), float(jx @ jy), float(jy @ jy)
+        gx, gy = float(jx @ resid), float(jy @ resid)
+        det = a * d - b * b
+        if det > 1e-12 * max(a * d, 1e-300):
+            step = np.array([(b * gy - d * gx) / det, (b * gx - a * gy) / det])
+        else:
+            step, *_ = np.linalg.lstsq(np.column_stack((jx, jy)), -resid, rcond=None)
         c = c + step
-        if float(np.linalg.norm(step)) < FIT_TOL:
+        if math.hypot(float(step[0]), float(step[1])) < FIT_TOL:
             break
     return c
 
@@ -107,8 +115,16 @@ class Lidar:
         body: pymunk.Body,
         shape_filter: pymunk.ShapeFilter,
         identify: Callable[[pymunk.Body], int],
+        *,
+        cull: bool = True,
     ) -> LidarScan:
-        """Cast every ray from ``body``'s centre; ``identify`` maps a hit body to a robot index."""
+        """Cast every ray from ``body``'s centre; ``identify`` maps a hit body to a robot index.
+
+        With ``cull`` (the default) rays are cast only where a shape within range can be: a ray
+        outside every such shape's angular sector finds nothing, so the scan is the same as
+        casting all of them (tests/test_world.py compares both), at a fraction of the cost —
+        ten robots' scans took 44 ms of every 100 ms step before.
+        """
         cfg = self.config
         origin = body.position
         heading = body.angle
@@ -116,7 +132,12 @@ class Lidar:
         hit = np.full(cfg.n_rays, -1, dtype=np.int64)
         # Draw noise for every ray so the random stream does not depend on what was hit.
         noise = self._rng.normal(0.0, cfg.sigma, size=cfg.n_rays) if cfg.sigma else None
-        for j, beta in enumerate(self.bearings):
+        if cull:
+            rays = np.flatnonzero(self._may_hit(space, origin, heading, shape_filter)).tolist()
+        else:
+            rays = range(cfg.n_rays)
+        for j in rays:
+            beta = self.bearings[j]
             world = heading + beta
             end = (
                 origin[0] + cfg.max_range * math.cos(world),
@@ -137,6 +158,29 @@ class Lidar:
             hit[j] = who
         return LidarScan(self.bearings, ranges, hit)
 
+    def _may_hit(
+        self,
+        space: pymunk.Space,
+        origin: pymunk.Vec2d,
+        heading: float,
+        shape_filter: pymunk.ShapeFilter,
+    ) -> npt.NDArray[np.bool_]:
+        """Rays whose direction lies in the angular sector of some shape within range."""
+        n = self.config.n_rays
+        found = space.point_query(origin, self.config.max_range, shape_filter)
+        mask = np.zeros(n, dtype=bool)
+        if not found:
+            return mask
+        angles = heading + self.bearings
+        for info in found:
+            sector = _sector(info.shape, origin)
+            if sector is None:
+                return np.ones(n, dtype=bool)  # the origin touches it: any ray may hit
+            centre, half = sector
+            off = np.abs((angles - centre + math.pi) % (2.0 * math.pi) - math.pi)
+            mask |= off <= half
+        return mask
+
     @staticmethod
     def locate(scan: LidarScan, radius: float, targets: Iterable[int]) -> dict[int, NeighbourFix]:
         """Fit each target robot's centre from its cluster of hits (targets not hit are absent)."""
@@ -153,3 +197,34 @@ class Lidar:
                 float(np.hypot(c[0], c[1])), float(math.atan2(c[1], c[0])), int(mask.sum())
             )
         return out
+
+
+#: widening of every sector (radians): far more than float rounding, far less than a ray step
+SECTOR_MARGIN: Final[float] = 1e-6
+
+
+def _sector(shape: pymunk.Shape, origin: pymunk.Vec2d) -> tuple[float, float] | None:
+    """(direction, half-width) of a cone from ``origin`` that contains the shape; None if the
+    origin lies on or in it (or too close to tell)."""
+    if isinstance(shape, pymunk.Circle):
+        centre = shape.body.local_to_world(shape.offset)
+        dx, dy = centre[0] - origin[0], centre[1] - origin[1]
+        d = math.hypot(dx, dy)
+        r = shape.radius
+        if d <= r * (1.0 + 1e-9) + 1e-12:
+            return None
+        return math.atan2(dy, dx), math.asin(r / d) + SECTOR_MARGIN
+    # Any other shape: the cone of its bounding box's corners (the box is convex).
+    bb = shape.bb
+    pad = 1e-9
+    inside_x = bb.left - pad <= origin[0] <= bb.right + pad
+    if inside_x and bb.bottom - pad <= origin[1] <= bb.top + pad:
+        return None
+    corners = [(bb.left, bb.bottom), (bb.left, bb.top), (bb.right, bb.bottom), (bb.right, bb.top)]
+    cx, cy = (bb.left + bb.right) / 2 - origin[0], (bb.bottom + bb.top) / 2 - origin[1]
+    mid = math.atan2(cy, cx)
+    offs = [
+        (math.atan2(y - origin[1], x - origin[0]) - mid + math.pi) % (2 * math.pi) - math.pi
+        for x, y in corners
+    ]
+    return mid, max(abs(o) for o in offs) + SECTOR_MARGIN

@@ -341,10 +341,13 @@ class SimProcess:
         robots: Sequence[int] | None = None,
     ) -> None:
         """Put measurement t of the given robots (all by default)."""
-        time_s = t * self.config.ts
         for i in range(self.n) if robots is None else robots:
-            msg = Measurement.from_agent_measurement(measurements[i], t, time_s)
-            pubs[i].put(encode(msg))
+            self._publish_one(pubs, t, measurements[i])
+
+    def _publish_one(self, pubs: Sequence[zenoh.Publisher], t: int, measurement: Any) -> None:
+        """Put measurement t of one robot."""
+        msg = Measurement.from_agent_measurement(measurement, t, t * self.config.ts)
+        pubs[measurement.agent].put(encode(msg))
 
     def _status(self, t: int, *, done: bool) -> bytes:
         """Encoded SimStatus at step t."""
@@ -483,8 +486,8 @@ class SimProcess:
                 )
                 deadline = time.monotonic() + cfg.ts
                 while t < steps and not self.stop.is_set():
-                    meas = self.world.measure()
-                    self._publish_measurements(pubs, t, meas)
+                    # Each robot's measurement goes out as soon as its own scan is done.
+                    meas = self.world.measure(lambda m, t=t: self._publish_one(pubs, t, m))
                     heartbeat_pub.put(self._status(t, done=False))
                     self._log_world(t, meas)
                     self._trace_errors()

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal, Protocol, runtime_checkable
 
@@ -69,8 +69,10 @@ class World(Protocol):
         """Body orientations (n,)."""
         ...
 
-    def measure(self) -> list[AgentMeasurement]:
-        """Every agent's own measurement, in its body frame."""
+    def measure(
+        self, each: Callable[[AgentMeasurement], None] | None = None
+    ) -> list[AgentMeasurement]:
+        """Every agent's own measurement, in its body frame; ``each`` gets each one when ready."""
         ...
 
     def apply(self, commands: Sequence[npt.NDArray[np.float64]]) -> None:

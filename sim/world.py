@@ -10,7 +10,7 @@ R(θ_i)·u_i every sampling period, its angular velocity to 0, so robots keep th
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Final
 
@@ -123,8 +123,14 @@ class PymunkWorld:
         """Robot index of a body, −1 for anything else."""
         return self._index.get(id(body), -1)
 
-    def measure(self) -> list[AgentMeasurement]:
-        """LIDAR fixes of each robot's neighbours; a neighbour not seen keeps its last fix."""
+    def measure(
+        self, each: Callable[[AgentMeasurement], None] | None = None
+    ) -> list[AgentMeasurement]:
+        """LIDAR fixes of each robot's neighbours; a neighbour not seen keeps its last fix.
+
+        ``each`` is called with every robot's measurement as soon as its scan is done (the sim
+        process publishes it then: the first robot need not wait for the tenth robot's scan).
+        """
         out = []
         for i, body in enumerate(self.robots):
             nbrs = self.graph.neighbours(i)
@@ -142,6 +148,8 @@ class PymunkWorld:
                     raise RuntimeError(f"robot {i + 1} cannot see neighbour {j + 1} at start")
             self._last[i] = rel
             out.append(AgentMeasurement.from_mapping(i, rel))
+            if each is not None:
+                each(out[-1])
         return out
 
     def apply(self, commands: Sequence[npt.NDArray[np.float64]]) -> None:

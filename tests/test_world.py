@@ -92,6 +92,66 @@ def test_lidar_scan_hits_and_ranges() -> None:
     assert fix.range == pytest.approx(1.0, abs=1e-9) and fix.bearing == pytest.approx(0, abs=1e-9)
 
 
+@pytest.mark.parametrize("seed", range(6))
+def test_culled_scan_equals_casting_every_ray(seed: int) -> None:
+    """Rays cast only toward shapes in range give the very scan of casting all of them."""
+    rng = np.random.default_rng(seed)
+    space = pymunk.Space()
+    bodies = []
+    for k in range(12):  # discs, some overlapping, some beyond range
+        b = pymunk.Body(1, 1)
+        b.position = tuple(rng.uniform(-4.0, 4.0, size=2))
+        b.angle = float(rng.uniform(-math.pi, math.pi))
+        c = pymunk.Circle(
+            b, float(rng.uniform(0.05, 0.4)), offset=(0.0, 0.0) if k % 3 else (0.1, 0)
+        )
+        c.filter = pymunk.ShapeFilter(group=k + 1)
+        space.add(b, c)
+        bodies.append(b)
+    # Other shapes take the bounding-box cone: a wall and a box.
+    static = space.static_body
+    space.add(pymunk.Segment(static, (-3.0, 2.5), (3.0, 2.9), 0.05))
+    box = pymunk.Body(body_type=pymunk.Body.STATIC)
+    box.position = (2.0, -2.0)
+    space.add(box, pymunk.Poly.create_box(box, (0.6, 0.3)))
+    ids = {b: i for i, b in enumerate(bodies)}
+    cfg = LidarConfig(n_rays=360, max_range=3.0, sigma=0.01 if seed % 2 else 0.0)
+    for me in bodies:
+        me_filter = next(iter(me.shapes)).filter
+        scans = []
+        for cull in (True, False):
+            lidar = Lidar(cfg, seed=seed)  # the same noise draws for both
+            scans.append(lidar.scan(space, me, me_filter, lambda b: ids.get(b, -1), cull=cull))
+        np.testing.assert_array_equal(scans[0].ranges, scans[1].ranges)
+        np.testing.assert_array_equal(scans[0].hit, scans[1].hit)
+
+
+def test_fit_circle_centre_matches_least_squares() -> None:
+    """The 2×2 normal-equation steps reach lstsq's fit to rounding, on noisy hits too."""
+
+    def lstsq_fit(pts: np.ndarray, radius: float) -> np.ndarray:
+        mean = pts.mean(axis=0)
+        c = mean + radius * mean / float(np.linalg.norm(mean))
+        for _ in range(20):
+            diff = pts - c
+            dist = np.linalg.norm(diff, axis=1)
+            step, *_ = np.linalg.lstsq(-diff / dist[:, None], -(dist - radius), rcond=None)
+            c = c + step
+        return c
+
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        centre = rng.uniform(0.5, 3.0) * np.array([1.0, rng.uniform(-1, 1)])
+        radius = 0.15
+        toward = math.atan2(-centre[1], -centre[0])
+        ang = toward + rng.uniform(-1.2, 1.2, size=int(rng.integers(2, 30)))
+        pts = centre + radius * np.column_stack((np.cos(ang), np.sin(ang)))
+        pts += rng.normal(0.0, 0.003, size=pts.shape)
+        np.testing.assert_allclose(
+            fit_circle_centre(pts, radius), lstsq_fit(pts, radius), rtol=0, atol=1e-12
+        )
+
+
 def test_fit_circle_centre() -> None:
     """Known-radius fit recovers the centre from a short visible arc."""
     centre, radius = np.array([0.6, -0.5]), 0.15
