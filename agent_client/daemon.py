@@ -189,6 +189,7 @@ class _Mailbox:
     acks: dict[str, RegisterAck] = field(default_factory=dict)
     waiting: set[int] = field(default_factory=set)
     late: int = 0
+    late_errors: int = 0
     rejected: int = 0
     resent: int = 0
 
@@ -246,6 +247,10 @@ class EdgeClient:
             log.warning("rejected an error message: %s", exc)
             return
         with self.box.cond:
+            if err.seq is not None and err.seq not in self.box.waiting:
+                # e.g. STALE_SEQ for a step given up at its deadline and superseded at the edge
+                self.box.late_errors += 1
+                return
             self.box.errors[err.seq] = err
             self.box.cond.notify_all()
 
@@ -685,6 +690,7 @@ class AgentDaemon:
             "registrations": m.registrations,
             "edge_errors": dict(m.errors),
             "late_results": self.edge.box.late,
+            "late_errors": self.edge.box.late_errors,
             "resent_steps": self.edge.box.resent,
             "latency_ms_p50": percentile(lat, 50),
             "latency_ms_p99": percentile(lat, 99),

@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final, Literal
 
 from edge_server.cache import RegistrationCache
-from edge_server.replicas import ReplicaSet
+from edge_server.replicas import ReplicaSet, peek_seq
 from protocol import keys as K
 from protocol.codec import decode, encode, error_reply
 from protocol.control import dataflow as df
@@ -189,6 +189,8 @@ class Task:
     agent_id: int  # from the key expression: the identity the router's ACL vouches for
     payload: bytes
     received: float = field(default_factory=time.perf_counter)
+    seq: int | None = None  # a step's seq as peeked at intake (None: unreadable)
+    arrival: int = 0  # intake order of steps
 
 
 class InlineWorker:
@@ -300,6 +302,7 @@ class EdgeMetrics:
 
     served: int = 0
     registrations: int = 0
+    superseded: int = 0
     errors: dict[str, int] = field(default_factory=dict)
     eval_ms: deque[float] = field(default_factory=lambda: deque(maxlen=METRICS_WINDOW))
     service_ms: deque[float] = field(default_factory=lambda: deque(maxlen=METRICS_WINDOW))
@@ -324,6 +327,7 @@ class EdgeMetrics:
             return {
                 "served": self.served,
                 "registrations": self.registrations,
+                "superseded": self.superseded,
                 "errors": dict(self.errors),
                 "eval_ms_p50": percentile(ev, 50),
                 "eval_ms_p99": percentile(ev, 99),
@@ -389,6 +393,10 @@ class EdgeDaemon:
         # UNKNOWN_AGENT, a known id whose key set is gone (evicted, replaced) UNKNOWN_KEY_SET.
         self._known_agents: set[int] = set()
         self._known_lock = threading.Lock()
+        # The last step that arrived from each agent (intake order, seq): it supersedes a
+        # queued earlier step of another seq (the same seq again is the agent re-sending it).
+        self._latest_step: dict[int, tuple[int, int | None]] = {}
+        self._arrivals = 0
 
     # -- lifecycle -----------------------------------------------------------------------
     def start(self) -> None:
@@ -497,6 +505,13 @@ class EdgeDaemon:
         if self.replicas is not None and not self.replicas.admit(kind, agent_id, payload):
             return  # another replica's agent, or ours but not settled yet
         task = Task(kind, agent_id, payload)
+        if kind == "step":
+            task.seq = peek_seq(payload)
+            with self._known_lock:
+                self._arrivals += 1
+                task.arrival = self._arrivals
+                if agent_id in self._known_agents:  # strangers' ids do not grow the map
+                    self._latest_step[agent_id] = (task.arrival, task.seq)
         depth = self._queue.qsize()
         if depth >= MAX_QUEUE:
             self._reply_error(agent_id, ProtocolError(ErrorCode.INTERNAL, "edge overloaded"))
@@ -527,6 +542,8 @@ class EdgeDaemon:
                 task.kind, task.agent_id, task.payload
             ):
                 continue  # ownership moved while queued: the new owner answers
+            if self._superseded(task):
+                continue
             with self._in_flight_lock:
                 self._in_flight += 1
             try:
@@ -542,6 +559,33 @@ class EdgeDaemon:
             finally:
                 with self._in_flight_lock:
                     self._in_flight -= 1
+
+    def _superseded(self, task: Task) -> bool:
+        """A step whose agent sent a newer one meanwhile: answer STALE_SEQ, do not evaluate.
+
+        The agent has moved on (it waits for one step at a time and gives up on the old one at
+        its deadline), so under overload the edge serves every agent's newest step instead of
+        working through a backlog nobody waits for.
+        """
+        if task.kind != "step":
+            return False
+        with self._known_lock:
+            arrival, newest = self._latest_step.get(task.agent_id, (0, None))
+        if arrival <= task.arrival or newest == task.seq:
+            return False
+        with self.metrics.lock:
+            self.metrics.superseded += 1
+        self._reply_error(
+            task.agent_id,
+            ProtocolError(
+                ErrorCode.STALE_SEQ,
+                f"seq {task.seq} superseded by the newer seq {newest} before it was served",
+                seq=task.seq,
+                agent_id=task.agent_id,
+            ),
+            level=logging.DEBUG,  # routine under overload: counted in the metrics instead
+        )
+        return True
 
     def _handle_register(self, task: Task) -> None:
         reg = decode(task.payload, Register)
@@ -668,11 +712,12 @@ class EdgeDaemon:
     def _publish(self, key: str, data: bytes) -> None:
         self._publisher(key).put(data)
 
-    def _reply_error(self, agent_id: int, exc: BaseException) -> None:
+    def _reply_error(self, agent_id: int, exc: BaseException, level: int = logging.INFO) -> None:
         """Send the typed ErrorMessage for a refused request (never raises)."""
         msg: ErrorMessage = error_reply(exc, agent_id=agent_id)
         self.metrics.error(msg.code.value)
-        log.info(
+        log.log(
+            level,
             "agent %d: %s%s: %s",
             agent_id,
             msg.code.value,

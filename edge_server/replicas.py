@@ -92,27 +92,41 @@ def rendezvous_owner(members: Iterable[str], fleet: str, agent_id: int) -> str:
     return max(members, key=lambda e: (rendezvous_weight(fleet, e, agent_id), e))
 
 
+#: canonical messages put ``seq`` within their first few hundred bytes (before any block)
+_PEEK_PREFIX: Final[int] = 1024
+
+
 def peek_seq(payload: bytes) -> int | None:
     """The ``seq`` of an encoded step without decoding its ciphertexts; None if unreadable."""
     try:
-        unpacker = msgpack.Unpacker(
-            raw=False,
-            max_buffer_size=max(len(payload), 1),
-            max_str_len=4096,
-            max_bin_len=len(payload),
-            max_array_len=64,
-            max_map_len=16,
-            max_ext_len=0,
-        )
-        unpacker.feed(payload)
-        for _ in range(unpacker.read_map_header()):
-            key = unpacker.unpack()
-            if key == "seq":
-                seq = unpacker.unpack()
-                return seq if type(seq) is int and 0 <= seq <= MAX_SEQ else None
-            unpacker.skip()
+        return _peek_seq(memoryview(payload)[:_PEEK_PREFIX], len(payload))
+    except msgpack.OutOfData:
+        pass  # seq is not in the prefix (a non-canonical field order): read it all
     except Exception:  # hostile bytes: no seq, nothing remembered
         return None
+    try:
+        return _peek_seq(payload, len(payload))
+    except Exception:
+        return None
+
+
+def _peek_seq(data: bytes | memoryview, size: int) -> int | None:
+    unpacker = msgpack.Unpacker(
+        raw=False,
+        max_buffer_size=max(size, 1),
+        max_str_len=4096,
+        max_bin_len=size,
+        max_array_len=64,
+        max_map_len=16,
+        max_ext_len=0,
+    )
+    unpacker.feed(data)
+    for _ in range(unpacker.read_map_header()):
+        key = unpacker.unpack()
+        if key == "seq":
+            seq = unpacker.unpack()
+            return seq if type(seq) is int and 0 <= seq <= MAX_SEQ else None
+        unpacker.skip()
     return None
 
 
@@ -398,10 +412,13 @@ class ReplicaSet:
         seq = peek_seq(payload)
         if seq is None and not hold:
             return  # an unreadable step of another replica's agent: nothing to answer later
+        superseded = None
         with self._lock:
             old = self._pending.pop(agent_id, None)
             if old is not None and old.payload is not None:
                 self._held_bytes -= len(old.payload)
+                if old.seq >= 0 and old.seq != seq:
+                    superseded = old.seq  # held here, never to be served: say so
             keep = hold and self._held_bytes + len(payload) <= MAX_HELD_BYTES
             if not keep and seq is None:
                 return
@@ -414,6 +431,17 @@ class ReplicaSet:
                 _, dropped = self._pending.popitem(last=False)
                 if dropped.payload is not None:
                     self._held_bytes -= len(dropped.payload)
+        if superseded is not None:
+            self._reply_error(
+                agent_id,
+                ProtocolError(
+                    ErrorCode.STALE_SEQ,
+                    f"seq {superseded} superseded by the newer seq {seq} while this replica"
+                    " settled",
+                    seq=superseded,
+                    agent_id=agent_id,
+                ),
+            )
 
     # -- the tick thread ------------------------------------------------------------------------
     def _connected(self) -> bool | None:

@@ -129,11 +129,16 @@ class HandAgent:
     """An agent done by hand: key, one measurement, raw requests."""
 
     def __init__(
-        self, session: zenoh.Session, agent_id: int = 0, seed: int = 1, fleet: str = FLEET
+        self,
+        session: zenoh.Session,
+        agent_id: int = 0,
+        seed: int = 1,
+        fleet: str = FLEET,
+        preset: str = "paper",
     ) -> None:
         scenario = paper_scenario()
         self.law = scenario.agent_law(agent_id)
-        self.agent = EncryptedAgent(self.law, get_preset("paper"), rng=CryptoRng.from_seed(seed))
+        self.agent = EncryptedAgent(self.law, get_preset(preset), rng=CryptoRng.from_seed(seed))
         self.measurement = make_world(scenario).measure()[agent_id]
         self.client = EdgeClient(session, fleet, agent_id)
         self.keys = eval_keys_to_wire(self.agent.eval_keys)
@@ -226,6 +231,56 @@ def test_duplicate_and_stale_seq(agent: HandAgent) -> None:
     assert isinstance(stale, ErrorMessage) and stale.code == ErrorCode.STALE_SEQ
     newer, _, _ = agent.step_payload(seq=101)
     assert isinstance(agent.request(newer, 101), StepResult)
+
+
+def test_a_backlog_is_superseded_by_each_agents_newest_step(
+    router: str, session: zenoh.Session, tmp_path: Path
+) -> None:
+    # Six steps at once to a one-worker edge: the one in service and the newest are computed,
+    # the ones in between are answered STALE_SEQ (superseded) — every seq gets one reply.
+    fleet = "backlog"
+    proc = start_edge(router, session, tmp_path, "edge-b", "--workers", "1", fleet=fleet)
+    hand = HandAgent(session, fleet=fleet, preset="paper-N30")
+    replies: dict[int, list[object]] = {}
+    lock = threading.Condition()
+
+    def on_reply(kind: type) -> object:
+        def cb(sample: zenoh.Sample) -> None:
+            msg = decode(sample.payload.to_bytes(), kind)
+            with lock:
+                replies.setdefault(msg.seq, []).append(msg)
+                lock.notify_all()
+
+        return cb
+
+    subs = [
+        session.declare_subscriber(K.result_key(fleet, 0), on_reply(StepResult)),
+        session.declare_subscriber(K.error_key(fleet, 0), on_reply(ErrorMessage)),
+    ]
+    try:
+        hand.register()
+        # one step first: the edge has settled (replicas.py) and the worker is warm
+        assert isinstance(hand.request(hand.step_payload(seq=999)[0], 999), StepResult)
+        seqs = list(range(1000, 1006))
+        payloads = [hand.step_payload(seq=s)[0] for s in seqs]
+        pub = session.declare_publisher(K.step_key(fleet, 0))
+        for p in payloads:
+            pub.put(p)
+        with lock:
+            ok = lock.wait_for(lambda: all(s in replies for s in seqs), timeout=REPLY_S)
+        pub.undeclare()
+    finally:
+        for s in subs:
+            s.undeclare()
+        hand.close()
+        assert stop(proc) == 0
+    assert ok, replies
+    assert all(len(replies[s]) == 1 for s in seqs), replies
+    kinds = {s: replies[s][0] for s in seqs}
+    assert isinstance(kinds[seqs[0]], StepResult) and isinstance(kinds[seqs[-1]], StepResult)
+    stale = [m for m in kinds.values() if isinstance(m, ErrorMessage)]
+    assert stale, "a 6-deep backlog on one worker should have superseded steps"
+    assert all(m.code == ErrorCode.STALE_SEQ and "superseded" in m.message for m in stale)
 
 
 def test_malformed_messages_get_typed_errors_and_the_edge_still_serves(

@@ -142,6 +142,24 @@ def test_a_starting_replica_holds_steps_until_settled_then_serves_them() -> None
     assert h.rs.admit("step", 7, _step(12))
 
 
+def test_a_held_step_replaced_by_a_newer_one_is_answered_stale() -> None:
+    # Settling holds one step per agent; an older held one is never served, and says so.
+    h = _Harness()
+    assert not h.rs.admit("step", 7, _step(11))
+    assert not h.rs.admit("step", 7, _step(12))
+    assert [(a, e.code, e.seq) for a, e in h.errors] == [(7, ErrorCode.STALE_SEQ, 11)]
+    assert not h.rs.admit("step", 7, _step(12))  # the same seq again (a re-send): no reply
+    assert len(h.errors) == 1
+    h.advance(0.3)
+    assert h.requeued == [("step", 7, _step(12))]
+
+
+def test_peek_seq_reads_past_a_short_prefix() -> None:
+    # seq after a large bin (not the canonical order): found by reading the whole message
+    data = msgpack.packb({"v": 1, "blob": b"x" * 5000, "seq": 77})
+    assert peek_seq(data) == 77 and peek_seq(data[:3000]) is None
+
+
 def test_the_new_owner_answers_the_departed_replicas_pending_step() -> None:
     h = _Harness()
     h.token("edge-b", put=True)
