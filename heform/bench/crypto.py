@@ -569,11 +569,16 @@ def _environment() -> dict[str, str]:
 
     import numpy as np
 
+    from heform.bench._host import speed_gauge_ms
+    from protocol.crypto import kernels
+
     return {
         "python": platform.python_version(),
         "numpy": np.__version__,
         "cpus": str(os.cpu_count()),
         "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", "default"),
+        "kernels": "on" if kernels.enabled() else "off",
+        "speed gauge ms": str(speed_gauge_ms()),
     }
 
 

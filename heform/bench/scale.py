@@ -22,8 +22,6 @@ from __future__ import annotations
 import argparse
 import heapq
 import json
-import os
-import platform
 import random
 import sys
 import threading
@@ -421,6 +419,9 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"heform bench scale: error: {exc}", file=sys.stderr)
         return 2
+    from heform.bench._host import host_info
+
+    host = host_info()  # before the cases: the gauge should see an idle host
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     fleet = "bench"
@@ -475,11 +476,7 @@ def run(args: argparse.Namespace) -> int:
         results.append(live)
     report = {
         "kind": "scale",
-        "host": {
-            "cpus": os.cpu_count(),
-            "python": platform.python_version(),
-            "machine": platform.machine(),
-        },
+        "host": host,
         "edge": {"workers": args.workers},
         "load": "one process, one zenoh client session per simulated agent; K/3 copies of the"
         " paper's triangle; one encrypted step per agent re-sent with a fresh seq at the rate,"
@@ -501,6 +498,10 @@ def run(args: argparse.Namespace) -> int:
                 f" {r.get('missed_deadlines', '-'):>7} {r.get('target', '-'):>22}"
                 f" {r.get('met', '-')}{' (live)' if r.get('case') == 'live' else ''}"
             )
+        print(
+            f"host: {host['cpus']} cpus, load {host['loadavg']}, kernels"
+            f" {'on' if host['kernels'] else 'off'}, speed gauge {host['speed_gauge_ms']} ms"
+        )
     return 0
 
 

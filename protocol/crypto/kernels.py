@@ -163,9 +163,15 @@ def warm_up() -> bool:
     """Compile (or load from numba's cache) every kernel now, not on the first request."""
     if not enabled():
         return False
-    u = np.zeros((2, 6), dtype=np.uint16)
-    for m in (u, u.copy()):
-        m.flags.writeable = m is u  # wire views are read-only: a specialisation of their own
+    # One specialisation per kind of matrix the edge meets, so that none is compiled (or
+    # loaded from the cache) in the middle of a request: its own arrays, and read-only views
+    # of received bytes at even and odd offsets (msgpack does not align bins).
+    raw = bytes(2 * 12 + 1)
+    for m in (
+        np.zeros((2, 6), dtype=np.uint16),
+        np.frombuffer(raw, dtype="<u2", count=12).reshape(2, 6),
+        np.frombuffer(raw, dtype="<u2", count=12, offset=1).reshape(2, 6),
+    ):
         limb_gemv(m, np.ones((1, 2), dtype=np.int64), 1)
     digits_longdiv(np.zeros((1, 7), dtype=np.int64), 10, 25, 14)
     return True
