@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from test_ring import n_digits  # the smallest l with base^l >= q
 
 from protocol.crypto import kernels
 from protocol.crypto.ring import LimbRing
@@ -43,15 +44,6 @@ def both_paths(fn):  # type: ignore[no-untyped-def]
     kernels.set_enabled(True)
     on = fn()
     return off, on
-
-
-def n_digits(q: int, base: int) -> int:
-    """The smallest l with base^l >= q."""
-    length, power = 1, base
-    while power < q:
-        power *= base
-        length += 1
-    return length
 
 
 @pytest.mark.parametrize("dmax", [1, 9, 5_000, 32_767, 32_768, 2**20])
