@@ -236,8 +236,8 @@ def test_duplicate_and_stale_seq(agent: HandAgent) -> None:
 def test_a_backlog_is_superseded_by_each_agents_newest_step(
     router: str, session: zenoh.Session, tmp_path: Path
 ) -> None:
-    # Six steps at once to a one-worker edge: the one in service and the newest are computed,
-    # the ones in between are answered STALE_SEQ (superseded) — every seq gets one reply.
+    # Six steps at once to a one-worker edge: the newest is computed, the ones before it are
+    # answered STALE_SEQ (superseded) unless already taken up — every seq gets one reply.
     fleet = "backlog"
     proc = start_edge(router, session, tmp_path, "edge-b", "--workers", "1", fleet=fleet)
     hand = HandAgent(session, fleet=fleet, preset="paper-N30")
@@ -264,8 +264,14 @@ def test_a_backlog_is_superseded_by_each_agents_newest_step(
         seqs = list(range(1000, 1006))
         payloads = [hand.step_payload(seq=s)[0] for s in seqs]
         pub = session.declare_publisher(K.step_key(fleet, 0))
-        for p in payloads:
-            pub.put(p)
+        # Paused, the edge cannot start on the first before the rest arrive: they all queue.
+        proc.send_signal(signal.SIGSTOP)
+        try:
+            for p in payloads:
+                pub.put(p)
+            time.sleep(0.2)  # let the router hand them on (the edge is stopped: nothing runs)
+        finally:
+            proc.send_signal(signal.SIGCONT)
         with lock:
             ok = lock.wait_for(lambda: all(s in replies for s in seqs), timeout=REPLY_S)
         pub.undeclare()
@@ -277,9 +283,9 @@ def test_a_backlog_is_superseded_by_each_agents_newest_step(
     assert ok, replies
     assert all(len(replies[s]) == 1 for s in seqs), replies
     kinds = {s: replies[s][0] for s in seqs}
-    assert isinstance(kinds[seqs[0]], StepResult) and isinstance(kinds[seqs[-1]], StepResult)
+    assert isinstance(kinds[seqs[-1]], StepResult)  # the newest is always computed
     stale = [m for m in kinds.values() if isinstance(m, ErrorMessage)]
-    assert stale, "a 6-deep backlog on one worker should have superseded steps"
+    assert len(stale) >= len(seqs) - 2, kinds  # at most one more was taken before the rest came
     assert all(m.code == ErrorCode.STALE_SEQ and "superseded" in m.message for m in stale)
 
 
