@@ -394,7 +394,8 @@ class EdgeDaemon:
         self._known_agents: set[int] = set()
         self._known_lock = threading.Lock()
         # The last step that arrived from each agent (intake order, seq): it supersedes a
-        # queued earlier step of another seq (the same seq again is the agent re-sending it).
+        # queued earlier step of a lower seq. Seqs only grow (they start at the clock), so a
+        # replayed old step never supersedes the agent's own; the same seq is a re-send.
         self._latest_step: dict[int, tuple[int, int | None]] = {}
         self._arrivals = 0
 
@@ -561,7 +562,7 @@ class EdgeDaemon:
                     self._in_flight -= 1
 
     def _superseded(self, task: Task) -> bool:
-        """A step whose agent sent a newer one meanwhile: answer STALE_SEQ, do not evaluate.
+        """A step whose agent sent a newer one (higher seq) since: answer STALE_SEQ, skip it.
 
         The agent has moved on (it waits for one step at a time and gives up on the old one at
         its deadline), so under overload the edge serves every agent's newest step instead of
@@ -571,7 +572,7 @@ class EdgeDaemon:
             return False
         with self._known_lock:
             arrival, newest = self._latest_step.get(task.agent_id, (0, None))
-        if arrival <= task.arrival or newest == task.seq:
+        if arrival <= task.arrival or newest is None or task.seq is None or newest <= task.seq:
             return False
         with self.metrics.lock:
             self.metrics.superseded += 1

@@ -412,13 +412,12 @@ class ReplicaSet:
         seq = peek_seq(payload)
         if seq is None and not hold:
             return  # an unreadable step of another replica's agent: nothing to answer later
-        superseded = None
         with self._lock:
             old = self._pending.pop(agent_id, None)
             if old is not None and old.payload is not None:
+                # Replaced without a reply: the agent has moved on to the newer step, and the
+                # older one may have been answered by the replica that served it meanwhile.
                 self._held_bytes -= len(old.payload)
-                if old.seq >= 0 and old.seq != seq:
-                    superseded = old.seq  # held here, never to be served: say so
             keep = hold and self._held_bytes + len(payload) <= MAX_HELD_BYTES
             if not keep and seq is None:
                 return
@@ -431,17 +430,6 @@ class ReplicaSet:
                 _, dropped = self._pending.popitem(last=False)
                 if dropped.payload is not None:
                     self._held_bytes -= len(dropped.payload)
-        if superseded is not None:
-            self._reply_error(
-                agent_id,
-                ProtocolError(
-                    ErrorCode.STALE_SEQ,
-                    f"seq {superseded} superseded by the newer seq {seq} while this replica"
-                    " settled",
-                    seq=superseded,
-                    agent_id=agent_id,
-                ),
-            )
 
     # -- the tick thread ------------------------------------------------------------------------
     def _connected(self) -> bool | None:

@@ -142,16 +142,14 @@ def test_a_starting_replica_holds_steps_until_settled_then_serves_them() -> None
     assert h.rs.admit("step", 7, _step(12))
 
 
-def test_a_held_step_replaced_by_a_newer_one_is_answered_stale() -> None:
-    # Settling holds one step per agent; an older held one is never served, and says so.
+def test_a_held_step_replaced_by_a_newer_one_is_dropped_without_a_reply() -> None:
+    # Settling holds one step per agent, the newest; an older one may have been answered by
+    # the replica that served the agent meanwhile, so it gets no second reply from here.
     h = _Harness()
     assert not h.rs.admit("step", 7, _step(11))
     assert not h.rs.admit("step", 7, _step(12))
-    assert [(a, e.code, e.seq) for a, e in h.errors] == [(7, ErrorCode.STALE_SEQ, 11)]
-    assert not h.rs.admit("step", 7, _step(12))  # the same seq again (a re-send): no reply
-    assert len(h.errors) == 1
     h.advance(0.3)
-    assert h.requeued == [("step", 7, _step(12))]
+    assert h.requeued == [("step", 7, _step(12))] and not h.errors
 
 
 def test_peek_seq_reads_past_a_short_prefix() -> None:
