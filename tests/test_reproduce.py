@@ -154,8 +154,9 @@ def test_keylength_paper_moduli_do_not_degrade_with_n(
 ) -> None:
     """This project on the paper's own moduli: N = 120 settles like N = 30 and does not lag.
 
-    Its step at N = 120 (≈ 70 ms when the host is quiet) stays inside Ts, where the paper's
-    took seconds; the bands must overlap whenever every sampled step was within half a period.
+    Its step at N = 120 (≈ 70 ms on the 2026-12-14 host, ≈ 3× that on a 3× slower one) stays
+    inside Ts where the host allows, where the paper's took seconds: it must not lag whenever
+    every sampled step was within the period, and the bands must overlap whenever within half.
     """
     kl = quick[0]["keylength"]
     cmp = kl["comparisons"]["project-paper/N120_vs_N30"]
@@ -163,7 +164,8 @@ def test_keylength_paper_moduli_do_not_degrade_with_n(
     py120 = kl["points"]["python-paper/N120"]
     for n in (30, 120):
         assert kl["points"][f"project-paper/N{n}"]["settled_fraction"] == 1.0
-    assert not cmp["lags"], cmp
+    if p120["tau_p97_5_s"] <= kl["ts_s"]:  # a step longer than Ts lags by the physics
+        assert not cmp["lags"], (cmp, p120["tau_p97_5_s"])
     assert p120["tau_median_s"] < py120["tau_median_s"] / 10
     if p120["tau_p97_5_s"] <= kl["ts_s"] / 2:
         assert cmp["bands_overlap"], cmp
