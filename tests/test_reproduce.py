@@ -131,7 +131,10 @@ def test_keylength_pure_python_lags_at_large_n(quick: tuple[dict[str, Any], Path
     # The first commands act later at N = 120 (robust even when a loaded machine makes both
     # diverge); and N = 120 never settles where N = 30 does not.
     assert cmp["rise_lag_s"] > kl["ts_s"], cmp
-    assert p120["settled_fraction"] <= p30["settled_fraction"]
+    if p30["tau_p97_5_s"] <= kl["ts_s"]:
+        # Where N = 30 keeps up with Ts, the slower N = 120 never settles more often. (On a
+        # host so slow that N = 30 misses Ts too, both degrade and the counts say little.)
+        assert p120["settled_fraction"] <= p30["settled_fraction"], (p30, p120)
 
 
 def test_keylength_fast_preset_bands_overlap(quick: tuple[dict[str, Any], Path, float]) -> None:
