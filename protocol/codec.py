@@ -143,6 +143,10 @@ def _to_wire(value: object) -> object:
 
 #: byte strings at least this long are not copied into msgpack's growing buffer
 _BIN_BY_REFERENCE: Final[int] = 1 << 16
+#: messages at least this long are read by the zero-copy reader. Its fixed cost (≈ 0.25 ms
+#: of Python per step request) is what msgpack spends copying ≈ 4 MB: below that, copying
+#: is cheaper (175 kB paper step: 0.04 ms against 0.29 ms; 1.7 MB: 0.12 against 0.28 ms).
+_VIEWS_FROM_SIZE: Final[int] = 4 * _MiB
 
 
 def _pack(value: object, packer: msgpack.Packer, out: list[bytes]) -> None:
@@ -294,7 +298,7 @@ def decode(
     if size > limit:
         raise ProtocolError(ErrorCode.OVERSIZE, f"{size} bytes exceed the limit of {limit}")
     try:
-        if size >= _BIN_BY_REFERENCE and type(data) is bytes:
+        if size >= _VIEWS_FROM_SIZE and type(data) is bytes:
             # Large messages carry large bins: read them as views of ``data`` (immutable), not
             # copies.
             obj = unpack(data, _limits(limit), view_from=_BIN_BY_REFERENCE)

@@ -773,20 +773,42 @@ def test_encoding_is_msgpacks_own_byte_for_byte_with_large_blocks(ps: str) -> No
 
 @functools.cache
 def _large_register() -> Register:
-    """A Register of 64 KiB and more (paper-N30): decoded by the zero-copy reader."""
+    """A Register of 4 MiB and more (paper-N60): decoded by the zero-copy reader."""
     keys = EvalKeys(
         **{
-            k: random_block("paper-N30", "enc2", (), 3 + i)
+            k: random_block("paper-N60", "enc2", (), 3 + i)
             for i, k in enumerate(("c1", "c2", "one", "gain"))
         }
     )
     return Register(
+        agent_id=0,
+        param_set="paper-N60",
+        key_set_id=key_set_id(keys),
+        eval_keys=keys,
+        edges=[EdgeSpec(edge="1-2", estimating=True)],
+    )
+
+
+def test_large_register_is_above_the_zero_copy_threshold() -> None:
+    from protocol.codec import _VIEWS_FROM_SIZE
+
+    assert len(encode(_large_register())) >= _VIEWS_FROM_SIZE
+
+
+def test_smaller_messages_decode_to_bytes() -> None:
+    # Below the threshold msgpack's copy is cheaper than the zero-copy reader.
+    keys = EvalKeys(
+        **{k: random_block("paper-N30", "enc2", (), 3) for k in ("c1", "c2", "one", "gain")}
+    )
+    reg = Register(
         agent_id=0,
         param_set="paper-N30",
         key_set_id=key_set_id(keys),
         eval_keys=keys,
         edges=[EdgeSpec(edge="1-2", estimating=True)],
     )
+    back = decode(encode(reg), Register)
+    assert type(back.eval_keys.c1.data) is bytes and back == reg
 
 
 def test_large_messages_decode_to_views_of_the_received_bytes() -> None:
@@ -812,12 +834,14 @@ def test_writable_views_are_not_accepted_as_block_data() -> None:
 @settings(max_examples=150, deadline=None)
 @given(st.data())
 def test_fuzz_mutated_large_messages(data: st.DataObject) -> None:
-    # The zero-copy reader serves messages of 64 KiB and more: hostile ones get typed errors.
+    # The zero-copy reader serves messages of 4 MiB and more: hostile ones get typed errors.
+    from protocol.codec import _VIEWS_FROM_SIZE
+
     base = bytearray(encode(_large_register()))
     for _ in range(data.draw(st.integers(1, 4))):
         pos = data.draw(st.one_of(st.integers(0, 400), st.integers(0, len(base) - 1)))
         base[pos] = data.draw(st.integers(0, 255))
-    cut = data.draw(st.one_of(st.just(len(base)), st.integers(1 << 16, len(base))))
+    cut = data.draw(st.one_of(st.just(len(base)), st.integers(_VIEWS_FROM_SIZE, len(base))))
     try:
         decode(bytes(base[:cut]), Register)
     except ProtocolError as exc:

@@ -9,6 +9,7 @@ import pytest
 
 from edge_server.evaluate import evaluate_step
 from protocol.control.dataflow import EdgeInput, EstimatorInput, EvalKeys
+from protocol.crypto import kernels
 from protocol.crypto.errors import CiphertextShapeError
 from protocol.crypto.lwe import Context
 from protocol.crypto.rng import CryptoRng
@@ -110,14 +111,26 @@ def test_operands_of_the_wrong_message_shape_are_refused() -> None:
         evaluate_step(ctx, keys, [EdgeInput(**good, estimator=est)])
 
 
-def test_evaluation_keys_are_packed_once_and_per_step_enc2_never() -> None:
-    # Evaluation keys live for the session (packed, cached on them); the agent's per-step
-    # Enc2 are read once in a single pass and keep no packed copy.
+@pytest.mark.parametrize("compiled", [False, True])
+def test_evaluation_keys_are_packed_once_and_per_step_enc2_never(compiled: bool) -> None:
+    # Evaluation keys live for the session (packed, cached on them, where the one-pass product
+    # is not compiled); the agent's per-step Enc2 are read once and keep no packed copy.
+    if compiled and not kernels.enabled():
+        pytest.skip("numba kernels unavailable here")
+    before = kernels.set_enabled(compiled)
+    try:
+        _check_packing(compiled)
+    finally:
+        kernels.set_enabled(before)
+
+
+def _check_packing(compiled: bool) -> None:
     ctx, rng, sk, keys = _setup("paper")
     edge = EdgeInput(
         "1-2", ctx.enc2(sk, [10, -20], rng), ctx.enc2(sk, 500, rng), ctx.enc(sk, 7, rng)
     )
     out = evaluate_step(ctx, keys, [edge])
     assert ctx.dec(sk, out[0].gradient).tolist() == [3 * 10 * 500 * 7, 3 * -20 * 500 * 7]
-    assert all(len(k._forms) == 1 for k in (keys.c1, keys.c2, keys.one, keys.gain))
+    want = 0 if compiled else 1
+    assert all(len(k._forms) == want for k in (keys.c1, keys.c2, keys.one, keys.gain))
     assert not edge.z._forms and not edge.z_inv._forms

@@ -127,6 +127,70 @@ def test_paper_sized_mult_is_exact(restore_kernels: None) -> None:
         assert int(ring.to_ints(on[0, k])) == want
 
 
+def limbs_mod(z: np.ndarray, q: int, K: int) -> np.ndarray:
+    """The canonical K limbs of Σ_t z_t·2^(16t) mod q, row by row, on Python ints."""
+    out = []
+    for row in z:
+        v = sum(int(x) << (16 * t) for t, x in enumerate(row)) % q
+        out.append([(v >> (16 * j)) & 0xFFFF for j in range(K)])
+    return np.array(out, dtype=np.int64).reshape(len(z), K)
+
+
+#: odd moduli just above and below limb boundaries, where a fold barely shrinks the value
+REDUCE_MODULI: Final = [
+    *MODULI,
+    3,
+    65_537,
+    2**64 + 13,
+    2**79 + 1,
+    2**80 - 65,
+    7 * 10**24 + 1,
+    2**17,
+    2**64,
+    2**95,
+]
+
+
+@pytest.mark.parametrize("q", REDUCE_MODULI)
+@pytest.mark.parametrize("bits", [16, 33, 47, 62])
+def test_reduction_is_the_integer_residue(restore_kernels: None, q: int, bits: int) -> None:
+    # Signed limb sums up to 2^62, shorter and longer than q's K limbs, both paths.
+    ring = LimbRing(q)
+    rng = np.random.default_rng(q % 1000 + bits)
+    for cols in sorted({1, ring.K, ring.K + 1, 2 * ring.K + 3}):
+        z = rng.integers(-(1 << bits) + 1, 1 << bits, size=(200, cols), dtype=np.int64)
+        z[0], z[1], z[2] = (1 << bits) - 1, -(1 << bits) + 1, 0  # the extremes and zero
+        want = limbs_mod(z, q, ring.K)
+        off, on = both_paths(lambda z=z: ring._reduce(z.copy(), bits))
+        np.testing.assert_array_equal(on, want)
+        np.testing.assert_array_equal(off, want)
+
+
+def test_reduction_table_must_cover_the_limbs() -> None:
+    ring = LimbRing(10**24)
+    with pytest.raises(ValueError, match="does not cover"):
+        kernels.reduce_rows(np.zeros((1, 8), dtype=np.int64), ring._fold_table(8), ring._qk, ring.q)
+
+
+@pytest.mark.parametrize("q", [10**24, 10**25, 3 * 10**20 + 7, 2**80 - 65, 65_537])
+def test_entry_check_finds_the_first_entry_at_or_above_q(restore_kernels: None, q: int) -> None:
+    # Entries below q pass; q itself, q + 1 and values tying q's top limbs are found where
+    # planted, in read-only views of bytes as the decoder hands them out.
+    ring = LimbRing(q)
+    rng = np.random.default_rng(q % 997)
+    vals = [int(v) % q for v in rng.integers(0, 2**62, size=400)]
+    vals[:3] = [q - 1, 0, q - 1 - (q - 1) % (1 << 16)]  # a top-limb tie below q
+    base = ring.compact(ring.from_ints(vals))
+    for bad_at, bad in [(None, None), (0, q), (250, q + 1), (399, 2 ** (16 * ring.K) - 1)]:
+        u = base.copy()
+        if bad_at is not None:
+            u[bad_at] = [(bad >> (16 * j)) & 0xFFFF for j in range(ring.K)]
+        raw = b"\0" + u.tobytes()  # odd offset: unaligned, as msgpack leaves bins
+        view = np.frombuffer(raw, dtype="<u2", offset=1).reshape(u.shape)
+        off, on = both_paths(lambda view=view: ring._first_ge_q(view))
+        assert on == off == (-1 if bad_at is None else bad_at)
+
+
 def test_env_var_turns_the_kernels_off() -> None:
     code = "from protocol.crypto import kernels; print(kernels.enabled(), kernels.warm_up())"
     env = {**os.environ, kernels.ENV_VAR: "numpy"}

@@ -134,7 +134,120 @@ def _compile() -> dict[str, Callable[..., Any]]:
             d[i, count - 1] = val
         return d
 
-    return {"limb_gemv": limb_gemv, "digits_longdiv": digits_longdiv}
+    @jit
+    def reduce_rows(z: Any, w: Any, qk: Any, qf: float, out: Any) -> None:  # pragma: no cover
+        # Per row: the canonical K limbs of Σ_t z[i, t]·2^(16t) mod q, exactly.
+        # w[t] holds the limbs of 2^(16t) mod q (t < T + 4); |z| < 2^62.
+        rows, T = z.shape
+        K = qk.shape[0]
+        x = np.empty(T + 4, dtype=np.int64)
+        acc = np.empty(K, dtype=np.int64)
+        for i in range(rows):
+            # 1. Limbs in [0, 2^16) and a sign: value = Σ x_t 2^(16t) − [neg]·2^(16n).
+            c = np.int64(0)
+            for t in range(T):
+                v = z[i, t] + c
+                x[t] = v & 0xFFFF
+                c = v >> 16
+            n = T
+            while c != 0 and c != -1:
+                x[n] = c & 0xFFFF
+                c >>= 16
+                n += 1
+            # 2. Fold every limb at or above K onto K limbs: |acc_j| < (n + 1)·2^32.
+            for j in range(K):
+                acc[j] = x[j] if j < n else 0
+            for t in range(K, n):
+                xt = x[t]
+                if xt != 0:
+                    for j in range(K):
+                        acc[j] += xt * w[t, j]
+            if c == -1:
+                for j in range(K):
+                    acc[j] -= w[n, j]
+            # 3. Carry: value = Σ acc_j 2^(16j) + c·2^(16K), |c| < (n + 2)·2^16, so the float
+            # quotient by q is within 2^-10 of the true one and k is off by at most one.
+            c = np.int64(0)
+            for j in range(K):
+                v = acc[j] + c
+                acc[j] = v & 0xFFFF
+                c = v >> 16
+            f = float(c)
+            for j in range(K - 1, -1, -1):
+                f = f * 65536.0 + float(acc[j])
+            k = np.int64(np.floor(f / qf))
+            for j in range(K):
+                acc[j] -= k * qk[j]
+            # 4. Now value = Σ acc_j 2^(16j) + hi·2^(16K) ∈ [−q, 2q): at most two
+            # corrections by q, then a last pass that finds it canonical.
+            hi = c
+            for _ in range(4):
+                c = np.int64(0)
+                for j in range(K):
+                    v = acc[j] + c
+                    acc[j] = v & 0xFFFF
+                    c = v >> 16
+                c += hi
+                hi = c
+                if c < 0:
+                    for j in range(K):
+                        acc[j] += qk[j]
+                    continue
+                ge = c > 0
+                if not ge:
+                    ge = True  # equal to q unless a limb from the top says otherwise
+                    for j in range(K - 1, -1, -1):
+                        if acc[j] != qk[j]:
+                            ge = acc[j] > qk[j]
+                            break
+                if not ge:
+                    break
+                for j in range(K):
+                    acc[j] -= qk[j]
+            for j in range(K):
+                out[i, j] = acc[j]
+
+    @jit
+    def carry_mask(z: Any, top_mask: int, out: Any) -> None:  # pragma: no cover - compiled
+        # Per row: the K limbs of Σ_t z[i, t]·2^(16t) mod 2^k (q = 2^k, top limb masked).
+        rows, T = z.shape
+        K = out.shape[1]
+        for i in range(rows):
+            c = np.int64(0)
+            for t in range(K):
+                v = c + (z[i, t] if t < T else 0)
+                out[i, t] = v & 0xFFFF
+                c = v >> 16
+            out[i, K - 1] &= top_mask
+
+    @jit
+    def first_ge_q(u: Any, qk: Any) -> int:  # pragma: no cover - compiled
+        # Index of the first row of canonical-form limbs (lower limbs < 2^16) >= q, or −1.
+        n, K = u.shape
+        qt = qk[K - 1]
+        for i in range(n):
+            top = np.int64(u[i, K - 1])
+            if top < qt:
+                continue
+            if top > qt:
+                return i
+            ge = True  # equal to q unless a lower limb decides
+            for j in range(K - 2, -1, -1):
+                v = np.int64(u[i, j])
+                if v != qk[j]:
+                    ge = v > qk[j]
+                    break
+            if ge:
+                return i
+        return -1
+
+    return {
+        "carry_mask": carry_mask,
+        "first_ge_q": first_ge_q,
+        "limb_gemv": limb_gemv,
+        "digits_longdiv": digits_longdiv,
+        "reduce_rows": reduce_rows,
+    }
 
 
 def _kernel(name: str) -> Callable[..., Any]:
@@ -159,6 +272,35 @@ def digits_longdiv(v: npt.NDArray[np.int64], base: int, count: int, c_max: int) 
     return _kernel("digits_longdiv")(np.ascontiguousarray(v), base, count, c_max)  # type: ignore[no-any-return]
 
 
+def reduce_rows(
+    z: npt.NDArray[np.int64], w: npt.NDArray[np.int64], qk: npt.NDArray[np.int64], q: int
+) -> npt.NDArray[np.int64]:
+    """Canonical limbs (M, K) mod q of int64 limb vectors z (M, T), |z_t| < 2^62.
+
+    ``w`` (at least T + 4 rows) holds the limbs of 2^(16t) mod q, ``qk`` the K limbs of q
+    (q < 2^(16K)); T + 4 must stay below 2^14 for the folded sums to fit.
+    """
+    rows, T = z.shape
+    K = qk.shape[0]
+    if w.shape[0] < T + 4 or w.shape[1] != K or T + 4 >= 1 << 14:
+        raise ValueError(f"fold table {w.shape} does not cover {T} limbs")
+    out = np.empty((rows, K), dtype=np.int64)
+    _kernel("reduce_rows")(np.ascontiguousarray(z, dtype=np.int64), w, qk, float(q), out)
+    return out
+
+
+def carry_mask(z: npt.NDArray[np.int64], limbs: int, top_mask: int) -> npt.NDArray[np.int64]:
+    """Canonical limbs (M, limbs) mod q = 2^k of int64 limb vectors z (M, T), |z_t| < 2^62."""
+    out = np.empty((z.shape[0], limbs), dtype=np.int64)
+    _kernel("carry_mask")(np.ascontiguousarray(z, dtype=np.int64), int(top_mask), out)
+    return out
+
+
+def first_ge_q(u: npt.NDArray[np.uint16], qk: npt.NDArray[np.int64]) -> int:
+    """Index of the first row of uint16 limbs u (M, K) whose value is >= q, or −1 if none is."""
+    return int(_kernel("first_ge_q")(u, qk))
+
+
 def warm_up() -> bool:
     """Compile (or load from numba's cache) every kernel now, not on the first request."""
     if not enabled():
@@ -173,5 +315,9 @@ def warm_up() -> bool:
         np.frombuffer(raw, dtype="<u2", count=12, offset=1).reshape(2, 6),
     ):
         limb_gemv(m, np.ones((1, 2), dtype=np.int64), 1)
+        first_ge_q(m, np.ones(6, dtype=np.int64))
     digits_longdiv(np.zeros((1, 7), dtype=np.int64), 10, 25, 14)
+    carry_mask(np.zeros((1, 3), dtype=np.int64), 2, 0xFF)
+    w = np.zeros((6, 2), dtype=np.int64)
+    reduce_rows(np.zeros((1, 2), dtype=np.int64), w, np.array([3, 0], dtype=np.int64), 3)
     return True

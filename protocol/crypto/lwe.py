@@ -373,11 +373,12 @@ class Context:
     def prepare_multiplier(self, m1: Enc2Ciphertext) -> Enc2Ciphertext:
         """Build (once) and cache the packed ×_C form of a long-lived Enc2 (evaluation keys).
 
-        Returns m1 itself. Where the ring has no packed form, products stay one-pass.
+        Returns m1 itself. Where the ring has no packed form, or its one-pass product is
+        compiled (and as fast), products stay one-pass.
         """
         self._check_ct2(m1)
         forms = m1._forms
-        if self._tag not in forms:
+        if self._tag not in forms and self.ring.prefers_packed:
             packed = self.ring.pack_matrix(m1.data, self.params.digit_max, self.l)
             if packed is not None:
                 forms[self._tag] = packed

@@ -70,12 +70,12 @@ class ParamSet(BaseModel):
             )
         return self
 
-    @property
+    @cached_property
     def q(self) -> int:
         """Ciphertext modulus q = L·p."""
         return self.L * self.p
 
-    @property
+    @cached_property
     def n_digits(self) -> int:
         """Gadget length l: the smallest l with B^l >= q (⌈log_B q⌉)."""
         length, power = 1, self.base
@@ -84,7 +84,7 @@ class ParamSet(BaseModel):
             length += 1
         return length
 
-    @property
+    @cached_property
     def rows(self) -> int:
         """Rows of an Enc2 ciphertext and of R = g ⊗ I_{N+1}: l·(N+1)."""
         return self.n_digits * (self.n + 1)

@@ -258,6 +258,11 @@ class Ring(ABC):
         out = self.combine(flat, m)
         return out.reshape((*lead, *out.shape[1:]))
 
+    @property
+    def prefers_packed(self) -> bool:
+        """Whether a long-lived ×_C matrix is worth a packed copy (else it is read as is)."""
+        return True
+
     def pack_matrix(self, m: Elems, digit_max: int, n_digits: int) -> object | None:
         """A ×_C-ready form of an Enc2 matrix (..., R, C) for |digits| <= digit_max, or None."""
         return None
@@ -503,6 +508,7 @@ class LimbRing(Ring):
         # H = 2^15·Σ 2^(16i): balanced base-2^16 digits are the limbs of x + H less 2^15
         self._half_digits = sum(1 << (LIMB_BITS * i + LIMB_BITS - 1) for i in range(K))
         self._fold_cache: dict[tuple[int, int], F64] = {}
+        self._table_cache: dict[int, I64] = {}
         self._lme_cache: dict[int, F64] = {}
 
     # -- reduction --------------------------------------------------------------------------
@@ -577,6 +583,8 @@ class LimbRing(Ring):
 
     def _first_ge_q(self, u: U16) -> int:
         """Index of the first row of limbs u (M, K) whose value is >= q, or −1 if none is."""
+        if kernels.enabled():
+            return kernels.first_ge_q(u, self._qk)
         if self.K % 2 == 0 and u.flags.c_contiguous:
             # One pass over the top 32-bit words; rows that tie q's top word are settled
             # limb by limb (for uniform entries, about one row in 2^(top bits of q)).
@@ -614,6 +622,9 @@ class LimbRing(Ring):
         z2 = z.reshape(-1, cols)
         if self.pow2:
             # 2^(16t) ≡ 0 for t >= K: drop those limbs, carry, mask the top.
+            if kernels.enabled():
+                out = kernels.carry_mask(z2, self.K, int(self.top_mask))
+                return out.reshape((*lead, self.K))
             if cols >= self.K:
                 x = z2[:, : self.K]
             else:
@@ -622,7 +633,19 @@ class LimbRing(Ring):
             _carry(x)
             x[:, -1] &= self.top_mask
             return np.ascontiguousarray(x).reshape((*lead, self.K))
+        if kernels.enabled() and bits <= 62:
+            out = kernels.reduce_rows(z2, self._fold_table(cols + 4), self._qk, self.q)
+            return out.reshape((*lead, self.K))
         return self._canon_f(self._split_fold(z2, bits)).reshape((*lead, self.K))
+
+    def _fold_table(self, n: int) -> I64:
+        """Limbs (n, K) of 2^(16t) mod q for t < n, as int64 (the compiled reduction's table)."""
+        w = self._table_cache.get(n)
+        if w is None:
+            rows = [_int_limbs(pow(2, LIMB_BITS * t, self.q), self.K) for t in range(n)]
+            w = np.array(rows, dtype=np.int64).reshape(n, self.K)
+            self._table_cache[n] = w
+        return w
 
     def _canon_small(self, z: I64) -> I64:
         """Canonicalise limb vectors (a fresh array) whose value lies in (−q, 2q)."""
@@ -1092,6 +1115,13 @@ class LimbRing(Ring):
             out = self._reduce(w.reshape(n_ct, cols, K), bits)
         return out.reshape((*lead, cols, K))
 
+    @property
+    def prefers_packed(self) -> bool:
+        # The compiled one-pass product reads the uint16 limbs (4.4 MB per paper-N120 key) at
+        # least as fast as BLAS reads a packed float64 copy of twice the size, which would
+        # also cost 35 MB per agent at the edge.
+        return not kernels.enabled()
+
     def pack_matrix(self, m: Elems, digit_max: int, n_digits: int) -> _Packed | None:
         rows, cols, K = m.shape[-3:]
         # Σ_r d_r·word < R·digit_max·2^32 must fit int64 once the digit pieces are recombined.
@@ -1179,7 +1209,7 @@ class LimbRing(Ring):
         m_, c_ = w.shape[:2]
         z = np.zeros((m_ * c_, 2 * K32), dtype=np.int64)
         z[:, 0::2] = w.reshape(m_ * c_, K32)
-        return self._canon_f(self._split_fold(z, bits)).reshape(m_, c_, K)
+        return self._reduce(z, bits).reshape(m_, c_, K)
 
     # -- Dec --------------------------------------------------------------------------------
     def _check_round(self, lscale: int, p: int) -> None:
