@@ -46,9 +46,10 @@ def both_paths(fn):  # type: ignore[no-untyped-def]
     return off, on
 
 
-@pytest.mark.parametrize("dmax", [1, 9, 5_000, 32_767, 32_768, 2**20])
+@pytest.mark.parametrize("dmax", [1, 9, 300, 4_095, 4_096, 5_000, 32_767, 32_768, 32_769, 2**20])
 def test_limb_gemv_is_the_integer_product(dmax: int) -> None:
-    # int32 row blocks below 2^31, and the int64 loop once one product would overflow int32.
+    # int32 row blocks below 2^31; int32 products summed in int64 where blocks would be short
+    # (base-2^16 digits); the int64 loop once one product would overflow int32.
     rng = np.random.default_rng(dmax)
     rows, span = 1000, 37
     m = rng.integers(0, 1 << 16, size=(rows, span), dtype=np.uint16)

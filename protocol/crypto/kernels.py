@@ -27,6 +27,8 @@ log = logging.getLogger("heform.kernels")
 ENV_VAR: Final[str] = "HEFORM_KERNELS"
 _INT32_SUM: Final[int] = (1 << 31) - 1
 _LIMB_MAX: Final[int] = (1 << 16) - 1
+#: int32 row blocks shorter than this flush more than they save (base-2^16 digits: 1 row)
+_MIN_INT32_BLOCK: Final[int] = 8
 
 _state: dict[str, Any] = {}
 
@@ -69,8 +71,18 @@ def _compile() -> dict[str, Callable[..., Any]]:
         # out[j, s] += Σ_r d[j, r]·m[r, s], one read of each row of m for all ciphertexts.
         # With block > 0 the sums run in int32 (twice the SIMD lanes of int64) over blocks of
         # rows short enough that |Σ| < block·max|d|·2^16 < 2^31, then flush into int64.
+        # With block == −1 every single product fits int32 (|d|·2^16 < 2^31, e.g. balanced
+        # base-2^16 digits) but short blocks would flush too often: int32 products, int64 sums.
         rows, span = m.shape
         n = d.shape[0]
+        if block == -1:
+            for r in range(rows):
+                for j in range(n):
+                    dj32 = np.int32(d[j, r])
+                    o = out[j]
+                    for s in range(span):
+                        o[s] += np.int64(dj32 * np.int32(m[r, s]))
+            return
         if block <= 0:
             for r in range(rows):
                 for j in range(n):
@@ -263,6 +275,8 @@ def limb_gemv(
     """
     out = np.zeros((d.shape[0], m.shape[1]), dtype=np.int64)
     block = _INT32_SUM // (max(dmax, 1) * _LIMB_MAX)  # 0: a single product overflows int32
+    if 0 < block < _MIN_INT32_BLOCK:
+        block = -1  # products in int32, sums in int64
     _kernel("limb_gemv")(m, np.ascontiguousarray(d, dtype=np.int64), out, block)
     return out
 

@@ -583,9 +583,11 @@ class LimbRing(Ring):
 
     def _first_ge_q(self, u: U16) -> int:
         """Index of the first row of limbs u (M, K) whose value is >= q, or −1 if none is."""
-        if kernels.enabled():
+        even = self.K % 2 == 0 and u.flags.c_contiguous
+        if kernels.enabled() and not even:
+            # (with an even limb count numpy's one pass over the top 32-bit words is as fast)
             return kernels.first_ge_q(u, self._qk)
-        if self.K % 2 == 0 and u.flags.c_contiguous:
+        if even:
             # One pass over the top 32-bit words; rows that tie q's top word are settled
             # limb by limb (for uniform entries, about one row in 2^(top bits of q)).
             top = u.view(np.uint32)[:, -1]
