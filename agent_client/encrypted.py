@@ -180,7 +180,8 @@ class EncryptedAgent:
         enc = self.encoding
         inputs: list[EdgeInput] = []
         enc2_msgs: list[int] = []  # z̄_x, z̄_y, z̃̄ of every edge, in edge order
-        pending: list[tuple[str, Ciphertext, EstimatorInput | None]] = []
+        enc_msgs: list[int] = []  # ē of every edge, [ξ̄̄,] ȳ, μ̄ of estimating ones
+        pending: list[tuple[str, int, tuple[int, int | None] | None, int]] = []
         private = StepPrivate()
         errors = self.law.distance_errors(measurement)
         for e in self.law.edges:
@@ -191,7 +192,7 @@ class EncryptedAgent:
             e_bar, s_e = quantize_log(np.array([errors[e.edge]]), enc.sp_e)
             zi, ei = int(zi_bar[0]), int(e_bar[0])
             scale_grad = self._s_c1[0] * s_z * s_zi[0] * s_e[0]
-            est_in: EstimatorInput | None = None
+            est_at: tuple[int, int | None] | None = None  # where ȳ (and ξ̄̄) sit in enc_msgs
             scale_comp = expect_comp = expect_xi = None
             if e.estimating and self.estimator:
                 mu_hat = self._mu_hat[e.edge]
@@ -204,21 +205,19 @@ class EncryptedAgent:
                 y_clip = float(np.clip(y, -enc.y_max, enc.y_max))
                 y_bar = int(quantize_uniform(np.array([y_clip]), 1.0 / enc.s2)[0])
                 mu_bar = int(quantize_uniform(np.array([mu_hat]), 1.0 / enc.s_mu)[0])
-                xi_ct = (
-                    self._xi_ct[e.edge]
-                    if self.mode == "evolve"
-                    else self.ctx.enc(self._sk, self._xi_int[e.edge], self._rng)
-                )
-                est_in = EstimatorInput(
-                    y=self.ctx.enc(self._sk, y_bar, self._rng),
-                    mu=self.ctx.enc(self._sk, mu_bar, self._rng),
-                    xi=xi_ct,
-                )
+                # ȳ, μ̄ (and ξ̄̄ when re-encrypted) join the step's one Enc call below.
+                xi_at = None
+                if self.mode != "evolve":
+                    xi_at = len(enc_msgs)
+                    enc_msgs.append(self._xi_int[e.edge])
+                est_at = (len(enc_msgs), xi_at)
+                enc_msgs.extend([y_bar, mu_bar])
                 scale_comp = self._s_c2[0] * s_z * s_zi[0] / enc.s_mu
                 expect_comp = [self._c2_bar * int(zc) * zi * mu_bar for zc in z_bar]
                 expect_xi = self._xi_int[e.edge] + self._gain_bar * y_bar
             enc2_msgs.extend([int(z_bar[0]), int(z_bar[1]), zi])
-            pending.append((e.label, self.ctx.enc(self._sk, ei, self._rng), est_in))
+            pending.append((e.label, len(enc_msgs), est_at, e.edge))
+            enc_msgs.append(ei)
             private.edges.append(
                 _EdgePrivate(
                     edge=e.edge,
@@ -232,10 +231,23 @@ class EncryptedAgent:
                 )
             )
         # All Enc2 of the step in one call: with a pool their masks are one contiguous
-        # pooled block, handed out as views; on the wire each is still its own block.
+        # pooled block, handed out as views; on the wire each is still its own block. All
+        # Enc likewise (one call instead of one per integer: ≈ 0.1 ms each at N = 10).
         both = self._enc2(enc2_msgs).data if pending else None
-        for k, (label, e_ct, est_in) in enumerate(pending):
-            assert both is not None
+        encs = self.ctx.enc(self._sk, enc_msgs, self._rng).data if pending else None
+        for k, (label, e_at, est_at, edge) in enumerate(pending):
+            assert both is not None and encs is not None
+            e_ct = Ciphertext(self.params, encs[e_at])
+            est_in: EstimatorInput | None = None
+            if est_at is not None:
+                y_at, xi_at = est_at
+                est_in = EstimatorInput(
+                    y=Ciphertext(self.params, encs[y_at]),
+                    mu=Ciphertext(self.params, encs[y_at + 1]),
+                    xi=(
+                        self._xi_ct[edge] if xi_at is None else Ciphertext(self.params, encs[xi_at])
+                    ),
+                )
             inputs.append(
                 EdgeInput(
                     edge=label,

@@ -202,6 +202,28 @@ def test_env_var_turns_the_kernels_off() -> None:
     assert out.stdout.split() == ["False", "False"]
 
 
+def test_encrypting_and_decrypting_never_load_numba() -> None:
+    # An agent only encrypts and decrypts: the kernels (and numba's ≈ 115 MiB) stay unloaded
+    # until something asks for ×_C, as the edge does at start.
+    code = (
+        "import sys\n"
+        "from protocol.crypto import kernels\n"
+        "from protocol.crypto.lwe import Context\n"
+        "from protocol.crypto.rng import CryptoRng\n"
+        "ctx = Context.for_preset('paper'); rng = CryptoRng.from_seed(1); sk = ctx.keygen(rng)\n"
+        "c, c2 = ctx.enc(sk, [3, -4], rng), ctx.enc2(sk, 5, rng)\n"
+        "assert ctx.dec(sk, c).tolist() == [3, -4]\n"
+        "print('numba' in sys.modules, kernels.ready())\n"
+        "assert ctx.dec(sk, ctx.mult_shared(c2, c)).tolist() == [15, -20]\n"
+        "print('numba' in sys.modules, kernels.ready())\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["False", "False", "True", "True"]
+
+
 def test_set_enabled_reports_the_previous_setting(restore_kernels: None) -> None:
     assert kernels.set_enabled(False) is True
     assert kernels.enabled() is False

@@ -40,6 +40,9 @@ DEFAULT_CASES: Final[tuple[tuple[int, str, str | None], ...]] = (
     (10, "paper", "thread"),
     (30, "paper", "process"),
     (3, "paper-N120", "thread"),
+    # Not a target: the same key length on the power-of-two preset (q = 2^96, base 2^16),
+    # whose Enc2 has 6 digit rows per entry instead of the paper's 25.
+    (3, "fast@N120", "thread"),
 )
 TARGET_P99_MS: Final[dict[tuple[int, str], float]] = {(3, "paper"): 10.0, (3, "paper-N120"): 50.0}
 TARGET_NO_MISS: Final[frozenset[tuple[int, str]]] = frozenset({(30, "paper")})
@@ -57,7 +60,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--case", action="append", default=None, metavar="AGENTSxPRESET[:POOL]",
         help="a case such as 3xpaper, 3xpaper-N120 or 30xpaper:process (repeatable; default:"
-        " the four targets, 30 agents with worker processes, the others with threads)",
+        " the four targets and 3xfast@N120, 30 agents with worker processes, the others with"
+        " threads)",
     )  # fmt: skip
     parser.add_argument(
         "--duration", type=float, default=DEFAULT_DURATION_S, metavar="S",
@@ -90,6 +94,34 @@ def parse_case(text: str) -> tuple[int, str, str | None]:
     if pool not in ("", "thread", "process"):
         raise ValueError(f"case {text!r}: pool must be thread or process")
     return int(count), preset, pool or None
+
+
+#: bounds that keep one case finite and the machine usable
+MAX_AGENTS: Final[int] = 300
+MAX_RATE_HZ: Final[float] = 1000.0
+MAX_DURATION_S: Final[float] = 3600.0
+
+
+def check_arguments(args: argparse.Namespace, cases: list[tuple[int, str, str | None]]) -> None:
+    """Refuse values that cannot make a run (ValueError with the reason)."""
+    from protocol.crypto.errors import ParameterError
+    from protocol.crypto.params import get_preset
+
+    if not 0 < args.duration <= MAX_DURATION_S:
+        raise ValueError(f"--duration must lie in (0, {MAX_DURATION_S:g}] s, got {args.duration}")
+    if not 0 < args.rate <= MAX_RATE_HZ:
+        raise ValueError(f"--rate must lie in (0, {MAX_RATE_HZ:g}] Hz, got {args.rate}")
+    if args.workers < 1:
+        raise ValueError(f"--workers must be at least 1, got {args.workers}")
+    if args.live < 0:
+        raise ValueError(f"--live must be >= 0 s, got {args.live}")
+    for n_agents, preset, _ in cases:
+        if n_agents > MAX_AGENTS:
+            raise ValueError(f"{n_agents} agents exceed the bench's {MAX_AGENTS}")
+        try:
+            get_preset(preset)
+        except (KeyError, ValueError, ParameterError) as exc:
+            raise ValueError(f"unknown preset {preset!r}: {exc}") from None
 
 
 # -- simulated agents ----------------------------------------------------------------------------
@@ -416,6 +448,7 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         cases = [parse_case(c) for c in args.case] if args.case else list(DEFAULT_CASES)
+        check_arguments(args, cases)
     except ValueError as exc:
         print(f"heform bench scale: error: {exc}", file=sys.stderr)
         return 2

@@ -40,6 +40,16 @@ def enabled() -> bool:
     return bool(_state["on"])
 
 
+def ready() -> bool:
+    """Whether the kernels are on *and already loaded*; never loads numba itself.
+
+    The cheap, everywhere-used steps (reduction mod q, the entry check) take the kernels only
+    in a process that has loaded them for ×_C (the edge, at start): an agent, which only
+    encrypts and decrypts, saves numba's start-up (≈ 3 s of CPU) and ≈ 115 MiB of memory.
+    """
+    return bool(_state.get("on")) and _state.get("kernels") is not None
+
+
 def set_enabled(on: bool) -> bool:
     """Use (True) or bypass (False) the kernels; returns the previous setting (for tests)."""
     before = enabled()

@@ -584,7 +584,7 @@ class LimbRing(Ring):
     def _first_ge_q(self, u: U16) -> int:
         """Index of the first row of limbs u (M, K) whose value is >= q, or −1 if none is."""
         even = self.K % 2 == 0 and u.flags.c_contiguous
-        if kernels.enabled() and not even:
+        if kernels.ready() and not even:
             # (with an even limb count numpy's one pass over the top 32-bit words is as fast)
             return kernels.first_ge_q(u, self._qk)
         if even:
@@ -624,7 +624,7 @@ class LimbRing(Ring):
         z2 = z.reshape(-1, cols)
         if self.pow2:
             # 2^(16t) ≡ 0 for t >= K: drop those limbs, carry, mask the top.
-            if kernels.enabled():
+            if kernels.ready():
                 out = kernels.carry_mask(z2, self.K, int(self.top_mask))
                 return out.reshape((*lead, self.K))
             if cols >= self.K:
@@ -635,7 +635,7 @@ class LimbRing(Ring):
             _carry(x)
             x[:, -1] &= self.top_mask
             return np.ascontiguousarray(x).reshape((*lead, self.K))
-        if kernels.enabled() and bits <= 62:
+        if kernels.ready() and bits <= 62:
             out = kernels.reduce_rows(z2, self._fold_table(cols + 4), self._qk, self.q)
             return out.reshape((*lead, self.K))
         return self._canon_f(self._split_fold(z2, bits)).reshape((*lead, self.K))
