@@ -217,9 +217,7 @@ def test_encrypting_and_decrypting_never_load_numba() -> None:
         "assert ctx.dec(sk, ctx.mult_shared(c2, c)).tolist() == [15, -20]\n"
         "print('numba' in sys.modules, kernels.ready())\n"
     )
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120
-    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["False", "False", "True", "True"]
 
