@@ -75,29 +75,41 @@ class NeighbourFix:
 def fit_circle_centre(points: npt.NDArray[np.float64], radius: float) -> npt.NDArray[np.float64]:
     """Centre of a circle of known radius through points seen from the origin (least squares)."""
     pts = np.asarray(points, dtype=float).reshape(-1, 2)
-    mean = pts.mean(axis=0)
+    xs, ys = pts[:, 0].tolist(), pts[:, 1].tolist()
+    n = len(xs)
+    mx, my = math.fsum(xs) / n, math.fsum(ys) / n
     # The visible arc faces the sensor, so the centre lies one radius beyond it.
-    c = mean + radius * mean / float(np.linalg.norm(mean))
-    if len(pts) < 2:
-        return c
+    norm = math.hypot(mx, my)
+    cx, cy = mx + radius * mx / norm, my + radius * my / norm
+    if n < 2:
+        return np.array([cx, cy])
     for _ in range(FIT_ITERATIONS):
-        diff = pts - c
-        dist = np.hypot(diff[:, 0], diff[:, 1])
-        resid = dist - radius
-        jx, jy = -diff[:, 0] / dist, -diff[:, 1] / dist
-        # Gauss–Newton step from the 2×2 normal equations (hits span a visible arc, so JᵀJ is
-        # well conditioned; lstsq where it is not): a tenth of lstsq's cost per iteration.
-        a, b, d = float(jx @ jx), float(jx @ jy), float(jy @ jy)
-        gx, gy = float(jx @ resid), float(jy @ resid)
+        # Gauss–Newton step from the 2×2 normal equations, in plain floats: a cluster holds
+        # tens of hits, where numpy's per-call cost was most of the fit (≈ 3× slower).
+        a = b = d = gx = gy = 0.0
+        for x, y in zip(xs, ys, strict=True):
+            dx, dy = x - cx, y - cy
+            dist = math.hypot(dx, dy)
+            resid = dist - radius
+            jx, jy = -dx / dist, -dy / dist
+            a += jx * jx
+            b += jx * jy
+            d += jy * jy
+            gx += jx * resid
+            gy += jy * resid
         det = a * d - b * b
         if det > 1e-12 * max(a * d, 1e-300):
-            step = np.array([(b * gy - d * gx) / det, (b * gx - a * gy) / det])
-        else:
-            step, *_ = np.linalg.lstsq(np.column_stack((jx, jy)), -resid, rcond=None)
-        c = c + step
-        if math.hypot(float(step[0]), float(step[1])) < FIT_TOL:
+            sx, sy = (b * gy - d * gx) / det, (b * gx - a * gy) / det
+        else:  # hits on a line through the centre: lstsq's minimum-norm step
+            diff = pts - (cx, cy)
+            dist_v = np.hypot(diff[:, 0], diff[:, 1])
+            jac = np.column_stack((-diff[:, 0] / dist_v, -diff[:, 1] / dist_v))
+            step, *_ = np.linalg.lstsq(jac, -(dist_v - radius), rcond=None)
+            sx, sy = float(step[0]), float(step[1])
+        cx, cy = cx + sx, cy + sy
+        if math.hypot(sx, sy) < FIT_TOL:
             break
-    return c
+    return np.array([cx, cy])
 
 
 class Lidar:
@@ -133,7 +145,12 @@ class Lidar:
         # Draw noise for every ray so the random stream does not depend on what was hit.
         noise = self._rng.normal(0.0, cfg.sigma, size=cfg.n_rays) if cfg.sigma else None
         if cull:
-            rays = np.flatnonzero(self._may_hit(space, origin, heading, shape_filter)).tolist()
+            found = space.point_query(origin, cfg.max_range, shape_filter)
+            rays = np.flatnonzero(self._may_hit(found, origin, heading)).tolist()
+            discs = _discs(found, origin)
+            if discs is not None:
+                self._cast_discs(discs, rays, origin, heading, identify, noise, ranges, hit)
+                return LidarScan(self.bearings, ranges, hit)
         else:
             rays = range(cfg.n_rays)
         for j in rays:
@@ -158,16 +175,77 @@ class Lidar:
             hit[j] = who
         return LidarScan(self.bearings, ranges, hit)
 
-    def _may_hit(
+    def _cast_discs(
         self,
-        space: pymunk.Space,
+        discs: list[tuple[float, float, float, pymunk.Shape]],
+        rays: list[int],
         origin: pymunk.Vec2d,
         heading: float,
-        shape_filter: pymunk.ShapeFilter,
+        identify: Callable[[pymunk.Body], int],
+        noise: npt.NDArray[np.float64] | None,
+        ranges: npt.NDArray[np.float64],
+        hit: npt.NDArray[np.int64],
+    ) -> None:
+        """Every ray at once against discs only: Chipmunk's own circle–segment test, in numpy.
+
+        The same floating-point operations in the same order as ``cpCircleShape``'s segment
+        query (and the nearest hit, as ``segment_query_first`` keeps it), so the ranges are
+        those of casting each ray through pymunk (tests/test_world.py compares them bit for
+        bit) at a tenth of the cost: pymunk's per-ray Python wrapper was most of a scan.
+        """
+        cfg = self.config
+        if not rays or not discs:
+            return
+        ox, oy = float(origin[0]), float(origin[1])
+        worlds = [heading + self.bearings[j] for j in rays]
+        # Ray ends exactly as the per-ray cast computes them (math.cos, not numpy's).
+        bx = np.array([ox + cfg.max_range * math.cos(w) for w in worlds])
+        by = np.array([oy + cfg.max_range * math.sin(w) for w in worlds])
+        # (disc, ray) arrays: one pass of numpy calls for all discs.
+        cx = np.array([d[0] for d in discs])[:, None]
+        cy = np.array([d[1] for d in discs])[:, None]
+        r = np.array([d[2] for d in discs])[:, None]
+        dax, day = ox - cx, oy - cy
+        dbx, dby = bx[None, :] - cx, by[None, :] - cy
+        aa = dax * dax + day * day
+        ab = dax * dbx + day * dby
+        bb = dbx * dbx + dby * dby
+        qa = aa - 2.0 * ab + bb
+        qb = ab - aa
+        det = qb * qb - qa * (aa - r * r)
+        ok = det >= 0.0
+        t_all = np.full(det.shape, np.inf)
+        t_all[ok] = (-qb[ok] - np.sqrt(det[ok])) / qa[ok]
+        t_all[~((t_all >= 0.0) & (t_all <= 1.0))] = np.inf
+        who = np.argmin(t_all, axis=0)  # the nearest disc (the first on a tie, as a cast keeps)
+        best = t_all[who, np.arange(len(rays))]
+        who[~np.isfinite(best)] = -1
+        idx = np.flatnonzero(who >= 0)
+        if idx.size == 0:
+            return
+        t = best[idx]
+        px = ox * (1.0 - t) + bx[idx] * t  # cpvlerp(a, b, t)
+        py = oy * (1.0 - t) + by[idx] * t
+        # math.hypot, as the per-ray cast uses: numpy's hypot differs in the last bit at times.
+        pts = zip(px.tolist(), py.tolist(), strict=True)
+        rng = np.array([math.hypot(x - ox, y - oy) for x, y in pts])
+        rng += cfg.bias
+        sel = np.asarray(rays, dtype=np.int64)[idx]
+        if noise is not None:
+            rng += noise[sel]
+        robot = np.array([identify(d[3].body) for d in discs], dtype=np.int64)[who[idx]]
+        keep = (cfg.min_range <= rng) & (rng <= cfg.max_range) & (robot >= 0)
+        ranges[sel[keep]] = rng[keep]
+        hit[sel[keep]] = robot[keep]
+
+    def _may_hit(
+        self,
+        found: list[pymunk.PointQueryInfo],
+        origin: pymunk.Vec2d,
+        heading: float,
     ) -> npt.NDArray[np.bool_]:
         """Rays whose direction lies in the angular sector of some shape within range."""
         n = self.config.n_rays
-        found = space.point_query(origin, self.config.max_range, shape_filter)
         mask = np.zeros(n, dtype=bool)
         if not found:
             return mask
@@ -197,6 +275,25 @@ class Lidar:
                 float(np.hypot(c[0], c[1])), float(math.atan2(c[1], c[0])), int(mask.sum())
             )
         return out
+
+
+def _discs(
+    found: list[pymunk.PointQueryInfo], origin: pymunk.Vec2d
+) -> list[tuple[float, float, float, pymunk.Shape]] | None:
+    """(centre x, centre y, radius, shape) of every shape in range if all are solid discs
+    that do not contain the origin; None (cast ray by ray) otherwise."""
+    out = []
+    for info in found:
+        shape = info.shape
+        if not isinstance(shape, pymunk.Circle) or shape.sensor:
+            return None
+        centre = shape.body.local_to_world(shape.offset)
+        cx, cy = float(centre[0]), float(centre[1])
+        r = float(shape.radius)
+        if math.hypot(cx - origin[0], cy - origin[1]) <= r * (1.0 + 1e-9) + 1e-12:
+            return None
+        out.append((cx, cy, r, shape))
+    return out
 
 
 #: widening of every sector (radians): far more than float rounding, far less than a ray step

@@ -10,6 +10,7 @@ import pytest
 
 from protocol.control.graphs import Edge, FormationGraph, get_graph
 from protocol.control.law import rotation
+from sim import lidar as lidar_module
 from sim.lidar import Lidar, LidarConfig, fit_circle_centre
 from sim.world import COLLISION_SLOP, PymunkConfig, PymunkWorld
 
@@ -124,6 +125,66 @@ def test_culled_scan_equals_casting_every_ray(seed: int) -> None:
             scans.append(lidar.scan(space, me, me_filter, lambda b: ids.get(b, -1), cull=cull))
         np.testing.assert_array_equal(scans[0].ranges, scans[1].ranges)
         np.testing.assert_array_equal(scans[0].hit, scans[1].hit)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_disc_scan_equals_pymunks_own_casts_bit_for_bit(seed: int) -> None:
+    """With only discs in range the scan is computed for all rays at once; it must be the very
+    scan of casting every ray through pymunk (same ranges to the last bit, same hits)."""
+    rng = np.random.default_rng(100 + seed)
+    space = pymunk.Space()
+    bodies = []
+    for k in range(12):  # discs, some overlapping, some off-centre, some beyond range
+        b = pymunk.Body(1, 1)
+        b.position = tuple(rng.uniform(-4.0, 4.0, size=2))
+        b.angle = float(rng.uniform(-math.pi, math.pi))
+        c = pymunk.Circle(
+            b, float(rng.uniform(0.05, 0.4)), offset=(0.0, 0.0) if k % 3 else (0.1, -0.05)
+        )
+        c.filter = pymunk.ShapeFilter(group=k + 1)
+        space.add(b, c)
+        bodies.append(b)
+    ids = {b: i for i, b in enumerate(bodies) if i != 5}  # body 5 is no robot: never a hit
+    cfg = LidarConfig(n_rays=360, max_range=3.0, min_range=0.1, sigma=0.01 if seed % 2 else 0.0)
+    analytic = 0
+    for me in bodies:
+        me_filter = next(iter(me.shapes)).filter
+        found = space.point_query(me.position, cfg.max_range, me_filter)
+        analytic += lidar_module._discs(found, me.position) is not None
+        scans = []
+        for cull in (True, False):
+            lidar = Lidar(cfg, seed=seed)  # the same noise draws for both
+            scans.append(lidar.scan(space, me, me_filter, lambda b: ids.get(b, -1), cull=cull))
+        np.testing.assert_array_equal(scans[0].ranges, scans[1].ranges)
+        np.testing.assert_array_equal(scans[0].hit, scans[1].hit)
+    assert analytic >= 6  # most robots took the all-rays-at-once path
+
+
+def test_disc_scan_steps_aside_for_other_shapes_and_overlaps() -> None:
+    """A wall in range, or a disc over the sensor, sends the scan back to per-ray casts."""
+    space = pymunk.Space()
+    me = pymunk.Body(1, 1)
+    mine = pymunk.Circle(me, 0.15)
+    mine.filter = pymunk.ShapeFilter(group=1)
+    other = pymunk.Body(1, 1)
+    other.position = (1.0, 0.0)
+    theirs = pymunk.Circle(other, 0.15)
+    theirs.filter = pymunk.ShapeFilter(group=2)
+    space.add(me, mine, other, theirs)
+    found = space.point_query(me.position, 5.0, mine.filter)
+    assert lidar_module._discs(found, me.position) is not None
+    space.add(pymunk.Segment(space.static_body, (-1.0, 1.0), (1.0, 1.0), 0.02))
+    found = space.point_query(me.position, 5.0, mine.filter)
+    assert lidar_module._discs(found, me.position) is None
+    over = pymunk.Body(1, 1)
+    over.position = (0.05, 0.0)
+    disc = pymunk.Circle(over, 0.2)
+    disc.filter = pymunk.ShapeFilter(group=3)
+    space2 = pymunk.Space()
+    space2.add(over, disc)
+    found = space2.point_query((0.0, 0.0), 5.0, mine.filter)
+    assert found
+    assert lidar_module._discs(found, pymunk.Vec2d(0.0, 0.0)) is None
 
 
 def test_fit_circle_centre_matches_least_squares() -> None:
