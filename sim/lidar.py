@@ -135,7 +135,8 @@ class Lidar:
         With ``cull`` (the default) rays are cast only where a shape within range can be: a ray
         outside every such shape's angular sector finds nothing, so the scan is the same as
         casting all of them (tests/test_world.py compares both), at a fraction of the cost —
-        ten robots' scans took 44 ms of every 100 ms step before.
+        ten robots' scans took 44 ms of every 100 ms step before. When every shape in range is
+        a disc (robots are), the rays are intersected with them all at once (``_cast_discs``).
         """
         cfg = self.config
         origin = body.position
