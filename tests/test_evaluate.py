@@ -112,19 +112,14 @@ def test_operands_of_the_wrong_message_shape_are_refused() -> None:
 
 
 @pytest.mark.parametrize("compiled", [False, True])
-def test_evaluation_keys_are_packed_once_and_per_step_enc2_never(compiled: bool) -> None:
+def test_evaluation_keys_are_packed_once_and_per_step_enc2_never(
+    compiled: bool, restore_kernels: None
+) -> None:
     # Evaluation keys live for the session (packed, cached on them, where the one-pass product
     # is not compiled); the agent's per-step Enc2 are read once and keep no packed copy.
     if compiled and not kernels.enabled():
         pytest.skip("numba kernels unavailable here")
-    before = kernels.set_enabled(compiled)
-    try:
-        _check_packing(compiled)
-    finally:
-        kernels.set_enabled(before)
-
-
-def _check_packing(compiled: bool) -> None:
+    kernels.set_enabled(compiled)
     ctx, rng, sk, keys = _setup("paper")
     edge = EdgeInput(
         "1-2", ctx.enc2(sk, [10, -20], rng), ctx.enc2(sk, 500, rng), ctx.enc(sk, 7, rng)

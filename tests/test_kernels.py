@@ -5,7 +5,6 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-from collections.abc import Iterator
 from typing import Final
 
 import numpy as np
@@ -20,21 +19,13 @@ from protocol.crypto.ring import LimbRing
 PROPERTY: Final = settings(
     max_examples=25,
     deadline=None,
-    # restore_kernels only has to act once, after the last example
+    # restore_kernels (tests/conftest.py) only has to act once, after the last example
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
 )
 #: the paper's moduli and a few the kernels must not special-case (odd, 2^96, 2^128)
 MODULI: Final = [10**24, 10**25, 3 * 10**20 + 7, 2**96, 2**128 - 159]
 
 pytestmark = pytest.mark.skipif(not kernels.enabled(), reason="numba kernels unavailable here")
-
-
-@pytest.fixture
-def restore_kernels() -> Iterator[None]:
-    """Tests switch the kernels off and on; leave the process as it was."""
-    before = kernels.enabled()
-    yield
-    kernels.set_enabled(before)
 
 
 def both_paths(fn):  # type: ignore[no-untyped-def]

@@ -285,17 +285,10 @@ def test_enc2_ciphertext_shape() -> None:
 
 
 @pytest.mark.parametrize("name", ["paper", "paper-N30@N12", "fast@N12", "u64@N12"])
-def test_one_pass_and_prepared_products_are_identical(name: str) -> None:
+def test_one_pass_and_prepared_products_are_identical(name: str, restore_kernels: None) -> None:
     # Both forms of ×_C compute D(c)·M mod q exactly: the same ciphertext, bit for bit. The
     # packed form is built where the one-pass product is not compiled: numpy's path here.
-    before = kernels.set_enabled(False)
-    try:
-        _check_forms(name)
-    finally:
-        kernels.set_enabled(before)
-
-
-def _check_forms(name: str) -> None:
+    kernels.set_enabled(False)
     ctx = Context.for_preset(name)
     rng = CryptoRng.from_seed(f"forms/{name}")
     sk = ctx.keygen(rng)

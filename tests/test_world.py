@@ -72,8 +72,8 @@ def test_lidar_noise_is_seeded_and_bounded() -> None:
     assert err.max() < 0.02
 
 
-def test_lidar_scan_hits_and_ranges() -> None:
-    """A single disc 1 m ahead: hits cluster around bearing 0 at range ≥ 0.85 m."""
+def _two_discs() -> tuple[pymunk.Space, pymunk.Body, pymunk.Circle, pymunk.Body]:
+    """The sensor's disc (group 1) at the origin and one of the same radius 1 m ahead."""
     space = pymunk.Space()
     me = pymunk.Body(1, 1)
     mine = pymunk.Circle(me, 0.15)
@@ -83,6 +83,30 @@ def test_lidar_scan_hits_and_ranges() -> None:
     theirs = pymunk.Circle(other, 0.15)
     theirs.filter = pymunk.ShapeFilter(group=2)
     space.add(me, mine, other, theirs)
+    return space, me, mine, other
+
+
+def _random_discs(
+    rng: np.random.Generator, offset: tuple[float, float]
+) -> tuple[pymunk.Space, list[pymunk.Body]]:
+    """12 discs of random size and pose, some overlapping, some beyond range, every third
+    one off its body's centre by ``offset``; each in a shape-filter group of its own."""
+    space = pymunk.Space()
+    bodies = []
+    for k in range(12):
+        b = pymunk.Body(1, 1)
+        b.position = tuple(rng.uniform(-4.0, 4.0, size=2))
+        b.angle = float(rng.uniform(-math.pi, math.pi))
+        c = pymunk.Circle(b, float(rng.uniform(0.05, 0.4)), offset=(0.0, 0.0) if k % 3 else offset)
+        c.filter = pymunk.ShapeFilter(group=k + 1)
+        space.add(b, c)
+        bodies.append(b)
+    return space, bodies
+
+
+def test_lidar_scan_hits_and_ranges() -> None:
+    """A single disc 1 m ahead: hits cluster around bearing 0 at range ≥ 0.85 m."""
+    space, me, mine, other = _two_discs()
     lidar = Lidar(LidarConfig(n_rays=720))
     scan = lidar.scan(space, me, mine.filter, lambda b: 1 if b is other else -1)
     hit = scan.hit == 1
@@ -96,19 +120,7 @@ def test_lidar_scan_hits_and_ranges() -> None:
 @pytest.mark.parametrize("seed", range(6))
 def test_culled_scan_equals_casting_every_ray(seed: int) -> None:
     """Rays cast only toward shapes in range give the very scan of casting all of them."""
-    rng = np.random.default_rng(seed)
-    space = pymunk.Space()
-    bodies = []
-    for k in range(12):  # discs, some overlapping, some beyond range
-        b = pymunk.Body(1, 1)
-        b.position = tuple(rng.uniform(-4.0, 4.0, size=2))
-        b.angle = float(rng.uniform(-math.pi, math.pi))
-        c = pymunk.Circle(
-            b, float(rng.uniform(0.05, 0.4)), offset=(0.0, 0.0) if k % 3 else (0.1, 0)
-        )
-        c.filter = pymunk.ShapeFilter(group=k + 1)
-        space.add(b, c)
-        bodies.append(b)
+    space, bodies = _random_discs(np.random.default_rng(seed), offset=(0.1, 0.0))
     # Other shapes take the bounding-box cone: a wall and a box.
     static = space.static_body
     space.add(pymunk.Segment(static, (-3.0, 2.5), (3.0, 2.9), 0.05))
@@ -131,19 +143,7 @@ def test_culled_scan_equals_casting_every_ray(seed: int) -> None:
 def test_disc_scan_equals_pymunks_own_casts_bit_for_bit(seed: int) -> None:
     """With only discs in range the scan is computed for all rays at once; it must be the very
     scan of casting every ray through pymunk (same ranges to the last bit, same hits)."""
-    rng = np.random.default_rng(100 + seed)
-    space = pymunk.Space()
-    bodies = []
-    for k in range(12):  # discs, some overlapping, some off-centre, some beyond range
-        b = pymunk.Body(1, 1)
-        b.position = tuple(rng.uniform(-4.0, 4.0, size=2))
-        b.angle = float(rng.uniform(-math.pi, math.pi))
-        c = pymunk.Circle(
-            b, float(rng.uniform(0.05, 0.4)), offset=(0.0, 0.0) if k % 3 else (0.1, -0.05)
-        )
-        c.filter = pymunk.ShapeFilter(group=k + 1)
-        space.add(b, c)
-        bodies.append(b)
+    space, bodies = _random_discs(np.random.default_rng(100 + seed), offset=(0.1, -0.05))
     ids = {b: i for i, b in enumerate(bodies) if i != 5}  # body 5 is no robot: never a hit
     cfg = LidarConfig(n_rays=360, max_range=3.0, min_range=0.1, sigma=0.01 if seed % 2 else 0.0)
     analytic = 0
@@ -162,15 +162,7 @@ def test_disc_scan_equals_pymunks_own_casts_bit_for_bit(seed: int) -> None:
 
 def test_disc_scan_steps_aside_for_other_shapes_and_overlaps() -> None:
     """A wall in range, or a disc over the sensor, sends the scan back to per-ray casts."""
-    space = pymunk.Space()
-    me = pymunk.Body(1, 1)
-    mine = pymunk.Circle(me, 0.15)
-    mine.filter = pymunk.ShapeFilter(group=1)
-    other = pymunk.Body(1, 1)
-    other.position = (1.0, 0.0)
-    theirs = pymunk.Circle(other, 0.15)
-    theirs.filter = pymunk.ShapeFilter(group=2)
-    space.add(me, mine, other, theirs)
+    space, me, mine, _ = _two_discs()
     found = space.point_query(me.position, 5.0, mine.filter)
     assert lidar_module._discs(found, me.position) is not None
     space.add(pymunk.Segment(space.static_body, (-1.0, 1.0), (1.0, 1.0), 0.02))

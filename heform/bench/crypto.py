@@ -565,20 +565,19 @@ def _table(rows: list[Row], env: dict[str, str]) -> str:
 
 def _environment() -> dict[str, str]:
     import os
-    import platform
 
     import numpy as np
 
-    from heform.bench._host import speed_gauge_ms
-    from protocol.crypto import kernels
+    from heform.bench._host import host_info
 
+    host = host_info()
     return {
-        "python": platform.python_version(),
+        "python": str(host["python"]),
         "numpy": np.__version__,
-        "cpus": str(os.cpu_count()),
+        "cpus": str(host["cpus"]),
         "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", "default"),
-        "kernels": "on" if kernels.enabled() else "off",
-        "speed gauge ms": str(speed_gauge_ms()),
+        "kernels": "on" if host["kernels"] else "off",
+        "speed gauge ms": str(host["speed_gauge_ms"]),
     }
 
 

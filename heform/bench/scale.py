@@ -104,7 +104,6 @@ MAX_DURATION_S: Final[float] = 3600.0
 
 def check_arguments(args: argparse.Namespace, cases: list[tuple[int, str, str | None]]) -> None:
     """Refuse values that cannot make a run (ValueError with the reason)."""
-    from protocol.crypto.errors import ParameterError
     from protocol.crypto.params import get_preset
 
     if not 0 < args.duration <= MAX_DURATION_S:
@@ -120,7 +119,7 @@ def check_arguments(args: argparse.Namespace, cases: list[tuple[int, str, str | 
             raise ValueError(f"{n_agents} agents exceed the bench's {MAX_AGENTS}")
         try:
             get_preset(preset)
-        except (KeyError, ValueError, ParameterError) as exc:
+        except (KeyError, ValueError) as exc:  # ParameterError is a ValueError
             raise ValueError(f"unknown preset {preset!r}: {exc}") from None
 
 
