@@ -213,6 +213,24 @@ def test_encrypting_and_decrypting_never_load_numba() -> None:
     assert out.stdout.split() == ["False", "False", "True", "True"]
 
 
+def test_kernels_load_from_numbas_cache_in_a_new_process() -> None:
+    # Every edge process (and worker) warms the kernels up before it announces itself: from
+    # the on-disk cache that is about 1 s, compiled afresh about 7 s, which edge restarts and
+    # replica take-overs cannot afford. A kernel that calls another jitted closure is never
+    # cached, so this fails the moment one does.
+    code = (
+        "from protocol.crypto import kernels\n"
+        "kernels.warm_up()\n"
+        "print(sum(sum(f.stats.cache_misses.values()) for f in kernels._state['kernels'].values()))"
+    )
+    runs = [
+        subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=180)
+        for _ in range(2)
+    ]
+    assert all(r.returncode == 0 for r in runs), runs[-1].stderr
+    assert runs[1].stdout.split() == ["0"]  # the second process compiled nothing
+
+
 def test_set_enabled_reports_the_previous_setting(restore_kernels: None) -> None:
     assert kernels.set_enabled(False) is True
     assert kernels.enabled() is False

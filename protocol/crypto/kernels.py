@@ -74,6 +74,9 @@ def _compile() -> dict[str, Callable[..., Any]]:
     """The jitted functions (compiled on first call, cached on disk by numba)."""
     from numba import njit
 
+    # Each kernel is self-contained on purpose: one that called another jitted function of
+    # this closure could not be cached, and every edge start would compile for ≈ 7 s instead
+    # of loading in ≈ 1 s (tests/test_kernels.py checks a new process compiles nothing).
     jit = njit(cache=True, nogil=True, boundscheck=False)
 
     @jit
@@ -157,25 +160,6 @@ def _compile() -> dict[str, Callable[..., Any]]:
         return d
 
     @jit
-    def carry_limbs(a: Any, n: int) -> Any:  # pragma: no cover - compiled
-        # In place: a[0..n) into [0, 2^16) by carrying upward; returns the (signed) carry out.
-        c = np.int64(0)
-        for j in range(n):
-            v = a[j] + c
-            a[j] = v & 0xFFFF
-            c = v >> 16
-        return c
-
-    @jit
-    def at_least_q(row: Any, qk: Any) -> bool:  # pragma: no cover - compiled
-        # value(row) >= q for K normalised limbs (each in [0, 2^16)), compared from the top.
-        for j in range(qk.shape[0] - 1, -1, -1):
-            v = np.int64(row[j])
-            if v != qk[j]:
-                return v > qk[j]
-        return True  # equal to q
-
-    @jit
     def reduce_rows(z: Any, w: Any, qk: Any, qf: float, out: Any) -> None:  # pragma: no cover
         # Per row: the canonical K limbs of Σ_t z[i, t]·2^(16t) mod q, exactly.
         # w[t] holds the limbs of 2^(16t) mod q (t < T + 4); |z| < 2^62.
@@ -185,8 +169,11 @@ def _compile() -> dict[str, Callable[..., Any]]:
         acc = np.empty(K, dtype=np.int64)
         for i in range(rows):
             # 1. Limbs in [0, 2^16) and a sign: value = Σ x_t 2^(16t) − [neg]·2^(16n).
-            x[:T] = z[i]
-            c = carry_limbs(x, T)
+            c = np.int64(0)
+            for t in range(T):
+                v = z[i, t] + c
+                x[t] = v & 0xFFFF
+                c = v >> 16
             n = T
             while c != 0 and c != -1:
                 x[n] = c & 0xFFFF
@@ -205,7 +192,11 @@ def _compile() -> dict[str, Callable[..., Any]]:
                     acc[j] -= w[n, j]
             # 3. Carry: value = Σ acc_j 2^(16j) + c·2^(16K), |c| < (n + 2)·2^16, so the float
             # quotient by q is within 2^-10 of the true one and k is off by at most one.
-            c = carry_limbs(acc, K)
+            c = np.int64(0)
+            for j in range(K):
+                v = acc[j] + c
+                acc[j] = v & 0xFFFF
+                c = v >> 16
             f = float(c)
             for j in range(K - 1, -1, -1):
                 f = f * 65536.0 + float(acc[j])
@@ -216,13 +207,25 @@ def _compile() -> dict[str, Callable[..., Any]]:
             # corrections by q, then a last pass that finds it canonical.
             hi = c
             for _ in range(4):
-                c = carry_limbs(acc, K) + hi
+                c = np.int64(0)
+                for j in range(K):
+                    v = acc[j] + c
+                    acc[j] = v & 0xFFFF
+                    c = v >> 16
+                c += hi
                 hi = c
                 if c < 0:
                     for j in range(K):
                         acc[j] += qk[j]
                     continue
-                if c == 0 and not at_least_q(acc, qk):
+                ge = c > 0
+                if not ge:
+                    ge = True  # equal to q unless a limb from the top says otherwise
+                    for j in range(K - 1, -1, -1):
+                        if acc[j] != qk[j]:
+                            ge = acc[j] > qk[j]
+                            break
+                if not ge:
                     break
                 for j in range(K):
                     acc[j] -= qk[j]
@@ -248,8 +251,18 @@ def _compile() -> dict[str, Callable[..., Any]]:
         n, K = u.shape
         qt = qk[K - 1]
         for i in range(n):
-            # Most rows are settled by the top limb; ties go limb by limb.
-            if np.int64(u[i, K - 1]) >= qt and at_least_q(u[i], qk):
+            top = np.int64(u[i, K - 1])
+            if top < qt:
+                continue
+            if top > qt:
+                return i
+            ge = True  # equal to q unless a lower limb decides
+            for j in range(K - 2, -1, -1):
+                v = np.int64(u[i, j])
+                if v != qk[j]:
+                    ge = v > qk[j]
+                    break
+            if ge:
                 return i
         return -1
 
