@@ -184,14 +184,18 @@ class EncryptedAgent:
         pending: list[tuple[str, int, tuple[int, int | None] | None, int]] = []
         private = StepPrivate()
         errors = self.law.distance_errors(measurement)
-        for e in self.law.edges:
-            z = self.law.z(measurement, e)
-            norm = math.hypot(float(z[0]), float(z[1]))
-            z_bar, s_z = quantize_log(z, enc.sp_z)
-            zi_bar, s_zi = quantize_log(np.array([1.0 / norm]), enc.sp_zinv)
-            e_bar, s_e = quantize_log(np.array([errors[e.edge]]), enc.sp_e)
-            zi, ei = int(zi_bar[0]), int(e_bar[0])
-            scale_grad = self._s_c1[0] * s_z * s_zi[0] * s_e[0]
+        edges = self.law.edges
+        # The quantizers are element-wise: one call per kind for all edges gives the same
+        # integers and scales as one call per edge (≈ 0.1 ms each saved on a slow host).
+        zs = np.array([self.law.z(measurement, e) for e in edges], dtype=float).reshape(-1, 2)
+        inv_norms = np.array([1.0 / math.hypot(float(z[0]), float(z[1])) for z in zs])
+        z_bars, s_zs = quantize_log(zs, enc.sp_z)
+        zi_bars, s_zis = quantize_log(inv_norms, enc.sp_zinv)
+        e_bars, s_es = quantize_log(np.array([errors[e.edge] for e in edges]), enc.sp_e)
+        for k, e in enumerate(edges):
+            z_bar, s_z = z_bars[k], s_zs[k]
+            zi, ei = int(zi_bars[k]), int(e_bars[k])
+            scale_grad = self._s_c1[0] * s_z * s_zis[k] * s_es[k]
             est_at: tuple[int, int | None] | None = None  # where ȳ (and ξ̄̄) sit in enc_msgs
             scale_comp = expect_comp = expect_xi = None
             if e.estimating and self.estimator:
@@ -212,7 +216,7 @@ class EncryptedAgent:
                     enc_msgs.append(self._xi_int[e.edge])
                 est_at = (len(enc_msgs), xi_at)
                 enc_msgs.extend([y_bar, mu_bar])
-                scale_comp = self._s_c2[0] * s_z * s_zi[0] / enc.s_mu
+                scale_comp = self._s_c2[0] * s_z * s_zis[k] / enc.s_mu
                 expect_comp = [self._c2_bar * int(zc) * zi * mu_bar for zc in z_bar]
                 expect_xi = self._xi_int[e.edge] + self._gain_bar * y_bar
             enc2_msgs.extend([int(z_bar[0]), int(z_bar[1]), zi])
@@ -264,22 +268,33 @@ class EncryptedAgent:
     ) -> npt.NDArray[np.float64]:
         """Decrypt, rescale and sum: u_i = −Σ b_ik g_k + Σ_tail h_k; advance μ̂."""
         by_label: Mapping[str, EdgeOutput] = {o.edge: o for o in outputs}
-        u = np.zeros(2)
+        # Every result ciphertext of the step decrypted in one call, then read back per edge.
+        parts: list[Ciphertext] = []
         for pe in private.edges:
             out = by_label.get(pe.label)
             if out is None:
                 raise ValueError(f"edge result for {pe.label} missing")
-            g_int, g_noise = self.ctx.dec_with_noise(self._sk, out.gradient)
-            self._note(g_int.tolist(), pe.expect_grad, g_noise)
-            u -= pe.sign * g_int.astype(float) / pe.scale_grad
+            parts.append(out.gradient)
             if pe.expect_comp is not None and pe.scale_comp is not None:
                 if out.compensation is None or out.xi_next is None:
                     raise ValueError(f"estimator results for {pe.label} missing")
-                h_int, h_noise = self.ctx.dec_with_noise(self._sk, out.compensation)
+                parts.extend([out.compensation, out.xi_next])
+        ints, noises = self._dec_all(parts)
+        u = np.zeros(2)
+        at = 0
+        for pe in private.edges:
+            out = by_label[pe.label]
+            g_int, g_noise = ints[at : at + 2], noises[at : at + 2]
+            at += 2
+            self._note(g_int.tolist(), pe.expect_grad, g_noise)
+            u -= pe.sign * g_int.astype(float) / pe.scale_grad
+            if pe.expect_comp is not None and pe.scale_comp is not None:
+                assert out.xi_next is not None
+                h_int, h_noise = ints[at : at + 2], noises[at : at + 2]
+                xi_val, xi_noise = int(ints[at + 2]), noises[at + 2 : at + 3]
+                at += 3
                 self._note(h_int.tolist(), pe.expect_comp, h_noise)
                 u += h_int.astype(float) / pe.scale_comp
-                xi_int, xi_noise = self.ctx.dec_with_noise(self._sk, out.xi_next)
-                xi_val = int(xi_int.reshape(-1)[0])
                 self._note([xi_val], [pe.expect_xi], xi_noise)
                 self._xi_int[pe.edge] = xi_val
                 self._xi_ct[pe.edge] = out.xi_next
@@ -288,6 +303,16 @@ class EncryptedAgent:
                     self.noise_watch.record(self.steps + 1, int(np.abs(xi_noise).max()))
         self.steps += 1
         return u
+
+    def _dec_all(self, parts: Sequence[Ciphertext]) -> tuple[npt.NDArray, npt.NDArray]:
+        """(Dec, noise) of every ciphertext of ``parts``, flattened in order."""
+        flat = []
+        for c in parts:
+            extra = c.data.ndim - len(c.shape)
+            flat.append(c.data.reshape((-1, *c.data.shape[c.data.ndim - extra :])))
+        both = Ciphertext(self.params, flat[0] if len(flat) == 1 else np.concatenate(flat))
+        m, e = self.ctx.dec_with_noise(self._sk, both)
+        return m.reshape(-1), e.reshape(-1)
 
     def _note(self, got: list[int], expected: Sequence[int | None], noise: npt.NDArray) -> None:
         bits = math.log2(float(np.abs(noise).max()) + 1.0)
