@@ -34,8 +34,9 @@ from protocol import keys as K
 from protocol import sim_messages as S
 from protocol.codec import decode, encode
 from protocol.control import dataflow as df
-from protocol.control.law import AgentMeasurement, PlainAgentController
+from protocol.control.law import AgentLaw, AgentMeasurement, PlainAgentController
 from protocol.crypto.params import ParamSet, get_preset
+from protocol.crypto.ring import make_ring
 from protocol.crypto.rng import CryptoRng
 from protocol.messages import (
     EVAL_KEY_ORDER,
@@ -374,6 +375,28 @@ class EdgeClient:
 # -- the agent -----------------------------------------------------------------------------------
 
 
+#: the zero pool holds this many steps' Enc2 blocks by default: the next step's are ready
+#: when its measurement arrives, and one step more absorbs a late filler
+AUTO_POOL_STEPS: Final[int] = 2
+#: ... unless that is more memory than this (N = 120, paper modulus: 4.4 MB per block)
+AUTO_POOL_MAX_BYTES: Final[int] = 64 * 1024 * 1024
+
+
+def auto_pool_capacity(law: AgentLaw, params: ParamSet, requested: int | None) -> int:
+    """Zero-pool blocks for an agent: ``requested``, or (None) two steps' worth within 64 MiB.
+
+    Precomputing the encryptions of zero in the idle part of each period takes about two
+    thirds of ``prepare`` off the step's critical path. On a loaded host, where every agent
+    gets its measurement at the same instant, that is the burst that makes deadlines late.
+    """
+    if requested is not None:
+        return requested
+    per_step = 3 * len(law.edges)
+    block = make_ring(params.q).width * params.rows * (params.n + 1)
+    fits = AUTO_POOL_MAX_BYTES // max(1, block)
+    return max(0, min(AUTO_POOL_STEPS * per_step, fits))
+
+
 @dataclass(frozen=True)
 class AgentConfig:
     """Settings of one agent daemon (``agent_id`` 0-based, as on the wire)."""
@@ -392,7 +415,8 @@ class AgentConfig:
     seed: int | None = None
     key_file: Path | None = None
     register_timeout_s: float = DEFAULT_REGISTER_TIMEOUT_S
-    pool_capacity: int = 0
+    #: Enc2 zero blocks precomputed between steps; None: :data:`AUTO_POOL_STEPS` steps' worth
+    pool_capacity: int | None = None
     metrics_out: Path | None = None
     faults: FaultConfig | None = None
 
@@ -495,7 +519,7 @@ class AgentDaemon:
             mode=config.mode,
             rng=rng,
             estimator=scenario.estimator,
-            pool_capacity=config.pool_capacity,
+            pool_capacity=auto_pool_capacity(self.law, self.params, config.pool_capacity),
         )
         refresh: Callable[[], None] | None = getattr(rng, "refresh", None)
         if refresh is not None:

@@ -66,10 +66,14 @@ class NoiseWatch:
     budget: int
     history: list[tuple[int, int]] = field(default_factory=list)
     warned_at: int | None = None
+    # max |e_t|/t so far: kept as records arrive (a rescan each step grows with the run)
+    _max_rate: float = 0.0
 
     def record(self, step: int, noise_abs: int) -> None:
         """Remember |noise| of the state at ``step``; warn once when the budget runs low."""
         self.history.append((step, noise_abs))
+        if step > 0:
+            self._max_rate = max(self._max_rate, noise_abs / step)
         predicted = self.predicted_failure_step()
         low = noise_abs >= NOISE_WARN_FRACTION * self.budget
         soon = predicted is not None and predicted - step <= max(10, step // 4)
@@ -86,8 +90,7 @@ class NoiseWatch:
 
     def growth_per_step(self) -> float:
         """Worst observed growth rate of |noise| (max over the record of |e_t|/t)."""
-        rates = [n / s for s, n in self.history if s > 0]
-        return max(rates) if rates else 0.0
+        return self._max_rate
 
     def predicted_failure_step(self) -> int | None:
         """Step at which linear extrapolation of the worst observed rate reaches L/2."""

@@ -116,17 +116,37 @@ def _tag_of(cls: type[WireModel]) -> str:
 
 
 # -- encoding -------------------------------------------------------------------------------
-def _to_wire(value: object) -> object:
-    """Plain msgpack-ready values; model fields in declaration order."""
-    if isinstance(value, BaseModel):
-        return {name: _to_wire(getattr(value, name)) for name in type(value).model_fields}
-    if isinstance(value, Enum):
-        return _to_wire(value.value)
-    if isinstance(value, tuple | list):
-        return [_to_wire(v) for v in value]
-    if value is None or type(value) in (bool, int, float, str, bytes):
+#: field names of each model class in declaration order (looked up once per class)
+_FIELDS: dict[type, tuple[str, ...]] = {}
+_PLAIN: Final = frozenset((bool, int, float, str, bytes, type(None)))
+
+
+def _fields(cls: type[BaseModel]) -> tuple[str, ...]:
+    names = _FIELDS.get(cls)
+    if names is None:
+        names = _FIELDS[cls] = tuple(cls.model_fields)
+    return names
+
+
+def _to_wire(value: object, big: list[int] | None = None) -> object:
+    """Plain msgpack-ready values; model fields in declaration order.
+
+    ``big`` collects the lengths of byte strings that :func:`_pack` passes by reference.
+    """
+    t = type(value)
+    if t in _PLAIN:
+        if t is bytes and big is not None and len(value) >= _BIN_BY_REFERENCE:  # type: ignore[arg-type]
+            big.append(len(value))  # type: ignore[arg-type]
         return value
+    if isinstance(value, BaseModel):
+        return {name: _to_wire(getattr(value, name), big) for name in _fields(t)}  # type: ignore[arg-type]
+    if isinstance(value, Enum):
+        return _to_wire(value.value, big)
+    if isinstance(value, tuple | list):
+        return [_to_wire(v, big) for v in value]
     if type(value) is memoryview and len(value) >= _BIN_BY_REFERENCE:
+        if big is not None:
+            big.append(len(value))
         return value  # a decoded message's large bin: packed by reference, not copied
     if isinstance(value, bool):
         return bool(value)
@@ -177,9 +197,15 @@ def encode(msg: Message, *, max_size: int | None = None) -> bytes:
     """The canonical msgpack bytes of a message (OVERSIZE if it exceeds its limit)."""
     if not isinstance(msg, WireModel) or type(msg) not in MESSAGE_CLASSES.values():
         raise TypeError(f"not a protocol message: {type(msg).__name__}")
-    chunks: list[bytes] = []
-    _pack(_to_wire(msg), msgpack.Packer(use_bin_type=True, strict_types=True), chunks)
-    data = b"".join(chunks)
+    big: list[int] = []
+    plain = _to_wire(msg, big)
+    if big:
+        chunks: list[bytes] = []
+        _pack(plain, msgpack.Packer(use_bin_type=True, strict_types=True), chunks)
+        data = b"".join(chunks)
+    else:
+        # No large bin: msgpack's own packer in one C call is ≈ 3× faster than _pack.
+        data = msgpack.packb(plain, use_bin_type=True, strict_types=True)
     limit = max_size if max_size is not None else SIZE_LIMITS[msg.type]
     if len(data) > limit:
         raise ProtocolError(

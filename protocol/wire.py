@@ -328,7 +328,7 @@ def block_from_ciphertext(ct: Ciphertext | Enc2Ciphertext) -> CiphertextBlock:
     """Encode an Enc or Enc2 ciphertext of a known parameter set as a wire block."""
     name = ct.params.name
     ctx = context_for(name)
-    if ct.params != ctx.params:
+    if ct.params is not ctx.params and ct.params != ctx.params:
         raise ProtocolError(
             ErrorCode.WRONG_PARAM_SET,
             f"ciphertext's parameter set differs from the preset named {name!r}",
@@ -349,8 +349,10 @@ def block_from_ciphertext(ct: Ciphertext | Enc2Ciphertext) -> CiphertextBlock:
         raise ProtocolError(
             ErrorCode.BAD_SHAPE, f"{kind} ciphertext of {name} has logical shape {logical}"
         )
-    return CiphertextBlock(
-        param_set=name, kind=kind, width=ring.width, shape=shape, data=ring.to_bytes(data)
+    # Everything the validator checks holds by construction here (set, width, length from
+    # this ring's own array); it stays for blocks that arrive from elsewhere.
+    return CiphertextBlock.model_construct(
+        param_set=name, kind=kind, width=ring.width, shape=tuple(shape), data=ring.to_bytes(data)
     )
 
 

@@ -22,6 +22,7 @@ from agent_client.daemon import (  # noqa: E402
     AgentDaemon,
     SimLink,
     agent_rng,
+    auto_pool_capacity,
     eval_keys_to_wire,
     run_agent,
 )
@@ -371,6 +372,8 @@ def test_agent_process_refuses_a_loose_key_file(router: str, tmp_path: Path) -> 
         (["--preset", "nope"], "unknown parameter set 'nope'"),
         (["--graph", "pentagon"], "pentagon"),
         (["--id", "7"], "7"),
+        (["--pool-capacity", "-1"], "a pool capacity is >= 0"),
+        (["--pool-capacity", "lots"], "expected a block count or auto"),
     ],
 )
 def test_agent_process_refuses_bad_configuration_before_connecting(
@@ -382,3 +385,25 @@ def test_agent_process_refuses_bad_configuration_before_connecting(
     assert r.returncode == 2, r.stderr
     assert "Traceback" not in r.stderr
     assert message in r.stderr
+
+
+@pytest.mark.parametrize(
+    ("preset", "graph", "agent", "want"),
+    [
+        ("paper", "triangle", 0, 12),  # 2 edges: 2 steps of 6 Enc2 blocks (29 kB each)
+        ("paper", "rigid:10", 3, 36),  # 6 edges
+        ("paper-N120", "triangle", 0, 12),  # 4.4 MB blocks: 53 MB, within 64 MiB
+        ("paper-N120", "rigid:10", 3, 15),  # 36 blocks would be 158 MB: capped at 64 MiB
+    ],
+)
+def test_auto_pool_holds_two_steps_within_64_mib(
+    preset: str, graph: str, agent: int, want: int
+) -> None:
+    params = get_preset(preset)
+    law = AgentConfig(agent_id=agent, graph=graph).scenario().agent_law(agent)
+    got = auto_pool_capacity(law, params, None)
+    assert got == want
+    block = params.rows * (params.n + 1) * 2 * (-(-(params.q - 1).bit_length() // 16))
+    assert got * block <= 64 * 1024 * 1024
+    assert auto_pool_capacity(law, params, 0) == 0  # an explicit count wins, 0 turns it off
+    assert auto_pool_capacity(law, params, 5) == 5

@@ -16,7 +16,7 @@ from agent_client.encrypted import (
 )
 from protocol.control.encoding import Encoding
 from protocol.control.law import ControlGains
-from protocol.control.quantizers import PlaintextOverflowError
+from protocol.control.quantizers import PlaintextOverflowError, quantize_log
 from protocol.control.scenario import build_scenario, paper_scenario
 from protocol.crypto.lwe import Context
 from protocol.crypto.params import ParamSet, get_preset
@@ -212,3 +212,36 @@ def test_gains_that_overflow_are_refused_before_the_run() -> None:
     sc = paper_scenario().with_changes(gains=ControlGains(kappa=1.0, ts=0.1))
     with pytest.raises(PlaintextOverflowError):
         EncryptedController(sc, "paper", encoding=Encoding(s2=1e-10), seed=1)
+
+
+def test_noise_watch_rate_is_the_worst_ratio_of_its_record() -> None:
+    watch = NoiseWatch(budget=10**6)
+    for step, noise in [(0, 50), (1, 30), (2, 100), (5, 200), (10, 90)]:
+        watch.record(step, noise)
+    assert watch.growth_per_step() == pytest.approx(50.0, rel=1e-12)  # 100 / 2
+    assert watch.predicted_failure_step() == 10**6 // 50
+    assert NoiseWatch(budget=10).growth_per_step() == 0.0
+
+
+def test_one_quantizer_call_per_kind_gives_the_per_edge_integers() -> None:
+    # prepare quantizes every edge at once; the integers it expects back must be those that
+    # quantizing each edge on its own gives (the quantizers are element-wise).
+    sc = build_scenario("rigid:10")
+    from sim.runner import make_world
+
+    m = make_world(sc, "pymunk", 0).measure()[3]
+    law = sc.agent_law(3)
+    agent = EncryptedAgent(law, get_preset("paper@N4"), rng=CryptoRng.from_seed(5))
+    _, private = agent.prepare(m)
+    enc, errors = agent.encoding, law.distance_errors(m)
+    assert len(private.edges) == len(law.edges) == 6
+    for pe, e in zip(private.edges, law.edges, strict=True):
+        z = law.z(m, e)
+        z_bar, s_z = quantize_log(z, enc.sp_z)
+        zi_bar, s_zi = quantize_log(np.array([1.0 / math.hypot(*z)]), enc.sp_zinv)
+        e_bar, s_e = quantize_log(np.array([errors[e.edge]]), enc.sp_e)
+        c1 = agent._c1_bar
+        assert pe.expect_grad == [c1 * int(zc) * int(zi_bar[0]) * int(e_bar[0]) for zc in z_bar]
+        want = agent._s_c1[0] * s_z * s_zi[0] * s_e[0]
+        np.testing.assert_array_equal(pe.scale_grad, want)
+    agent.close()

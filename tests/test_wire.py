@@ -53,6 +53,10 @@ def test_round_trip_enc_and_enc2(name: str) -> None:
         prod = ctx.mult(back2, ctx.enc(sk, np.full(shape, 3, dtype=np.int64), rng))
         assert np.array_equal(ctx.dec(sk, prod), 3 * np.array(m))
         assert block_from_ciphertext(back2) == b2
+        # Built without re-validation: the same model that validating its fields gives.
+        for made in (block, b2):
+            again = CiphertextBlock.model_validate(made.model_dump())
+            assert again == made and again.model_fields_set == made.model_fields_set
 
 
 @pytest.mark.parametrize("name", SETS)

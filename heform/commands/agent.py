@@ -19,6 +19,19 @@ EXIT_REGISTER: Final[int] = 3
 log = logging.getLogger("heform.agent")
 
 
+def _pool_capacity(text: str) -> int | None:
+    """``auto`` (None) or a block count >= 0 (argparse type)."""
+    if text.strip().lower() == "auto":
+        return None
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a block count or auto, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"a pool capacity is >= 0, got {value}")
+    return value
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the agent flags (plus the shared zenoh and rerun flags)."""
     from agent_client.faults import add_fault_arguments
@@ -76,8 +89,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="give up if no edge acknowledges the registration within S seconds (default 30)",
     )  # fmt: skip
     parser.add_argument(
-        "--pool-capacity", type=int, default=0, metavar="N",
-        help="precompute N Enc2 zero blocks in a background thread (default 0: off)",
+        "--pool-capacity", type=_pool_capacity, default=None, metavar="N|auto",
+        help="precompute N Enc2 zero blocks between steps in a background thread (default"
+        " auto: two steps' worth, at most 64 MiB; 0: off)",
     )  # fmt: skip
     parser.add_argument(
         "--metrics-out", type=Path, default=None, metavar="FILE",
