@@ -593,6 +593,19 @@ class AgentDaemon:
             self._edge_appeared.clear()
             with contextlib.suppress(RegistrationError):
                 self.register(timeout_s=max(0.0, deadline - time.monotonic()))
+        pool = self.agent.pool
+        if pool is not None:
+            # The filler would compete with this step (and with the edge and the other
+            # agents, which all got their measurements now): it refills once the step is done.
+            pool.pause()
+        try:
+            return self._step(t, m, received, deadline)
+        finally:
+            if pool is not None:
+                pool.resume()
+
+    def _step(self, t: int, m: AgentMeasurement, received: float, deadline: float) -> StepOutcome:
+        cfg = self.config
         inputs, private = self.agent.prepare(m)
         wire_inputs = inputs_to_wire(inputs)
         latency_ms: float | None = None

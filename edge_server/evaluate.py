@@ -37,12 +37,27 @@ def _check_shapes(e: EdgeInput) -> None:
             )
 
 
-def _edge_products(ctx: Context, e: EdgeInput) -> Ciphertext:
-    """z̄ ×_C (z̃̄ ×_C [ē, μ̄]): shape (P, 2) with P = 2 on an estimating edge, else 1."""
-    inner = [e.e] if e.estimator is None else [e.e, e.estimator.mu]
-    t = ctx.mult_shared(e.z_inv, _stack(ctx, inner))  # (P,)
-    parts = [ctx.mult_shared(Enc2Ciphertext(ctx.params, e.z.data[c]), t).data for c in (0, 1)]
-    return Ciphertext(ctx.params, np.stack(parts, axis=1))
+def _edge_products(ctx: Context, edges: Sequence[EdgeInput]) -> list[Ciphertext]:
+    """z̄ ×_C (z̃̄ ×_C [ē, μ̄]) per edge: shape (P, 2), P = 2 on an estimating edge, else 1.
+
+    Each stage runs as one batch over all edges (Context.mult_many): the products are those
+    of one ×_C at a time, with the per-product fixed costs paid once per stage.
+    """
+    inner = [
+        (e.z_inv, _stack(ctx, [e.e] if e.estimator is None else [e.e, e.estimator.mu]))
+        for e in edges
+    ]
+    ts = ctx.mult_many(inner)  # (P,) per edge
+    outer = [
+        (Enc2Ciphertext(ctx.params, e.z.data[c]), t)
+        for e, t in zip(edges, ts, strict=True)
+        for c in (0, 1)
+    ]
+    parts = ctx.mult_many(outer)
+    return [
+        Ciphertext(ctx.params, np.stack([parts[2 * k].data, parts[2 * k + 1].data], axis=1))
+        for k in range(len(edges))
+    ]
 
 
 def evaluate_step(ctx: Context, keys: EvalKeys, edges: Sequence[EdgeInput]) -> list[EdgeOutput]:
@@ -53,20 +68,24 @@ def evaluate_step(ctx: Context, keys: EvalKeys, edges: Sequence[EdgeInput]) -> l
         _check_shapes(e)
     for k in (keys.c1, keys.c2, keys.one, keys.gain):
         ctx.prepare_multiplier(k)
-    products = [_edge_products(ctx, e) for e in edges]
-    grad = ctx.mult_shared(
-        keys.c1, _stack(ctx, [Ciphertext(ctx.params, p.data[0]) for p in products])
-    )
+    products = _edge_products(ctx, edges)
+    grads = _stack(ctx, [Ciphertext(ctx.params, p.data[0]) for p in products])
     est_idx = [i for i, e in enumerate(edges) if e.estimator is not None]
-    comp = xi_next = Ciphertext(ctx.params, grad.data[:0])  # replaced when any edge estimates
     if est_idx:
         ests = [edges[i].estimator for i in est_idx]
-        comp = ctx.mult_shared(
-            keys.c2, _stack(ctx, [Ciphertext(ctx.params, products[i].data[1]) for i in est_idx])
+        comps = _stack(ctx, [Ciphertext(ctx.params, products[i].data[1]) for i in est_idx])
+        grad, comp, carried, update = ctx.mult_many(
+            [
+                (keys.c1, grads),
+                (keys.c2, comps),
+                (keys.one, _stack(ctx, [s.xi for s in ests if s is not None])),
+                (keys.gain, _stack(ctx, [s.y for s in ests if s is not None])),
+            ]
         )
-        carried = ctx.mult_shared(keys.one, _stack(ctx, [s.xi for s in ests if s is not None]))
-        update = ctx.mult_shared(keys.gain, _stack(ctx, [s.y for s in ests if s is not None]))
         xi_next = ctx.add(carried, update)
+    else:
+        (grad,) = ctx.mult_many([(keys.c1, grads)])
+        comp = xi_next = Ciphertext(ctx.params, grad.data[:0])  # no edge estimates
     out: list[EdgeOutput] = []
     for i, e in enumerate(edges):
         g = Ciphertext(ctx.params, grad.data[i])

@@ -231,20 +231,24 @@ def _limits(max_bin_len: int) -> Limits:
 
 def _check_structure(obj: object) -> None:
     """Bounded nesting and text-only map keys (iteratively: no recursion on hostile input)."""
+    if not isinstance(obj, dict | list | tuple):
+        return
+    # Only containers go on the stack: a step request has ~4 leaves per container.
     stack: list[tuple[object, int]] = [(obj, 1)]
     while stack:
         node, depth = stack.pop()
+        if depth > MAX_DEPTH:
+            raise ProtocolError(ErrorCode.MALFORMED, f"nested deeper than {MAX_DEPTH}")
         if isinstance(node, dict):
-            if depth > MAX_DEPTH:
-                raise ProtocolError(ErrorCode.MALFORMED, f"nested deeper than {MAX_DEPTH}")
             for key, value in node.items():
                 if not isinstance(key, str):
                     raise ProtocolError(ErrorCode.MALFORMED, "map keys must be text")
-                stack.append((value, depth + 1))
-        elif isinstance(node, list | tuple):
-            if depth > MAX_DEPTH:
-                raise ProtocolError(ErrorCode.MALFORMED, f"nested deeper than {MAX_DEPTH}")
-            stack.extend((value, depth + 1) for value in node)
+                if isinstance(value, dict | list | tuple):
+                    stack.append((value, depth + 1))
+        else:
+            for value in node:  # type: ignore[attr-defined]
+                if isinstance(value, dict | list | tuple):
+                    stack.append((value, depth + 1))
 
 
 def _small_int(value: object, top: int) -> int | None:

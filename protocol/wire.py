@@ -247,6 +247,10 @@ BlockData = Annotated[
 ]
 
 
+#: field names per wire model class (pydantic's model_fields is a descriptor: look it up once)
+_FIELD_NAMES: dict[type, tuple[str, ...]] = {}
+
+
 class WireModel(BaseModel):
     """Base of every wire model: immutable, no unknown fields, every field present on the wire.
 
@@ -267,7 +271,10 @@ class WireModel(BaseModel):
     def _wire_fields(cls, data: object, info: ValidationInfo) -> object:
         """On the wire every field must be present (nil-able ones as nil)."""
         if info.context and info.context.get("wire") and isinstance(data, dict):
-            missing = [name for name in cls.model_fields if name not in data]
+            names = _FIELD_NAMES.get(cls)
+            if names is None:
+                names = _FIELD_NAMES[cls] = tuple(cls.model_fields)
+            missing = [name for name in names if name not in data]
             if missing:
                 raise _custom(
                     "missing_field", f"missing field(s) {', '.join(missing)} in {cls.__name__}"

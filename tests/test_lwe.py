@@ -309,3 +309,28 @@ def test_shared_multiplier_must_encrypt_one_integer(paper: tuple) -> None:
     ctx, sk, rng = paper
     with pytest.raises(CiphertextShapeError, match="one integer"):
         ctx.mult_shared(ctx.enc2(sk, [1, 2], rng), ctx.enc(sk, [1, 2], rng))
+
+
+@pytest.mark.parametrize("kernels_on", [True, False])
+@pytest.mark.parametrize("name", ["paper@N4", "paper", "fast@N3", "u64@N8"])
+def test_mult_many_is_mult_shared_pair_by_pair(
+    name: str, kernels_on: bool, restore_kernels: None
+) -> None:
+    kernels.set_enabled(kernels_on)
+    ctx = Context.for_preset(name)
+    rng = CryptoRng.from_seed(f"mult-many/{name}")
+    sk = ctx.keygen(rng)
+    pairs = [
+        (ctx.enc2(sk, 3, rng), ctx.enc(sk, [5, -6], rng)),
+        (ctx.enc2(sk, -7, rng), ctx.enc(sk, 11, rng)),
+        (ctx.enc2(sk, 2, rng), ctx.enc(sk, [[1, 2], [3, -4]], rng)),
+    ]
+    many = ctx.mult_many(pairs)
+    for (m1, c2), got in zip(pairs, many, strict=True):
+        want = ctx.mult_shared(m1, c2)
+        assert got.data.shape == want.data.shape
+        assert np.array_equal(got.data, want.data)  # bit for bit, not just the same plaintext
+    assert ctx.dec(sk, many[2]).tolist() == [[2, 4], [6, -8]]
+    with pytest.raises(CiphertextShapeError):
+        ctx.mult_many([(ctx.enc2(sk, [1, 2], rng), ctx.enc(sk, [1, 2], rng))])
+    assert ctx.mult_many([]) == []

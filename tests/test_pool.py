@@ -114,3 +114,30 @@ def test_a_whole_batch_leaves_as_one_contiguous_view() -> None:
         c = ctx.enc(sk, [7, 8], rng)
         assert ctx.dec(sk, ctx.mult(spanning, c)).tolist() == [35, 48]
         assert pool.misses == 0
+
+
+def test_a_paused_pool_does_not_refill_until_resumed() -> None:
+    ctx = Context.for_preset("paper@N4")
+    rng = CryptoRng.from_seed("pool/pause")
+    sk = ctx.keygen(rng)
+    with ZeroPool(ctx, sk, capacity=4, rng=rng.spawn("pool"), batch=2) as pool:
+        # Full: the filler waits for room, so no batch is under way when pause() comes.
+        assert pool.wait_filled(4, timeout=TIMEOUT)
+        pool.pause()
+        pool.take(4)
+        # Paused: nothing arrives within a bounded wait, though there is room for it.
+        assert not pool.wait_filled(2, timeout=1.0)
+        assert len(pool) == 0
+        pool.resume()
+        assert pool.wait_filled(4, timeout=TIMEOUT)
+        m = ctx.enc2(sk, [3, 4], pool=pool)
+        assert ctx.dec(sk, ctx.mult(m, ctx.enc(sk, [5, 6], rng))).tolist() == [15, 24]
+
+
+def test_close_stops_a_paused_filler() -> None:
+    ctx = Context.for_preset("paper@N4")
+    rng = CryptoRng.from_seed("pool/pause-close")
+    pool = ZeroPool(ctx, ctx.keygen(rng), capacity=2, rng=rng.spawn("pool"), batch=2)
+    pool.pause()
+    pool.close()
+    assert pool._thread is not None and not pool._thread.is_alive()

@@ -19,6 +19,7 @@ entry r = i·(N+1) + j is digit i of column j).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
 from typing import TYPE_CHECKING
@@ -369,6 +370,38 @@ class Context:
         if packed is not None:
             return Ciphertext(self.params, self._mult_packed(c2.data, packed))
         return Ciphertext(self.params, self._mult_cold(c2.data, m1.data))
+
+    def mult_many(self, pairs: Sequence[tuple[Enc2Ciphertext, Ciphertext]]) -> list[Ciphertext]:
+        """:meth:`mult_shared` of every (multiplier, ciphertexts) pair, as one batch.
+
+        The same products bit for bit; a ring with compiled kernels decomposes all the
+        ciphertexts' digits and reduces all the results in one pass each.
+        """
+        cold_c: list[Elems] = []
+        cold_m: list[Elems] = []
+        where: list[int] = []
+        out: list[Ciphertext | None] = []
+        for m1, c2 in pairs:
+            self._check_ct2(m1)
+            self._check_ct(c2)
+            if m1.shape != ():
+                raise CiphertextShapeError(
+                    f"a shared multiplier must encrypt one integer, got message shape {m1.shape}"
+                )
+            packed = m1._forms.get(self._tag)
+            if packed is not None:
+                out.append(Ciphertext(self.params, self._mult_packed(c2.data, packed)))
+                continue
+            where.append(len(out))
+            out.append(None)
+            cold_c.append(c2.data)
+            cold_m.append(m1.data)
+        if cold_c:
+            balanced = self.params.digits == "balanced"
+            done = self.ring.mult_cold_many(cold_c, self.params.base, self.l, balanced, cold_m)
+            for i, data in zip(where, done, strict=True):
+                out[i] = Ciphertext(self.params, data)
+        return out  # type: ignore[return-value]
 
     def prepare_multiplier(self, m1: Enc2Ciphertext) -> Enc2Ciphertext:
         """Build (once) and cache the packed ×_C form of a long-lived Enc2 (evaluation keys).

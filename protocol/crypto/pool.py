@@ -49,6 +49,9 @@ class ZeroPool:
         self._items: deque[tuple[Elems, int]] = deque()
         self._cond = threading.Condition()
         self._stop = threading.Event()
+        # Set while the filler may run; an agent clears it for the busy part of its period.
+        self._idle = threading.Event()
+        self._idle.set()
         self.misses = 0
         self._thread: threading.Thread | None = None
         if start:
@@ -65,6 +68,9 @@ class ZeroPool:
             with self._cond:
                 while len(self._items) + self._batch > self.capacity and not self._stop.is_set():
                     self._cond.wait(0.5)
+            while not self._idle.wait(0.5):
+                if self._stop.is_set():
+                    return
             if self._stop.is_set():
                 return
             want = self._batch
@@ -72,6 +78,14 @@ class ZeroPool:
             with self._cond:
                 self._items.extend((block, i) for i in range(want))
                 self._cond.notify_all()
+
+    def pause(self) -> None:
+        """Hold the filler after its current batch (the owner's step is on the clock)."""
+        self._idle.clear()
+
+    def resume(self) -> None:
+        """Let the filler run again (the owner is idle until its next step)."""
+        self._idle.set()
 
     def __len__(self) -> int:
         with self._cond:
@@ -109,6 +123,7 @@ class ZeroPool:
     def close(self) -> None:
         """Stop the filler thread."""
         self._stop.set()
+        self._idle.set()
         with self._cond:
             self._cond.notify_all()
         if self._thread is not None:

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Final
 
@@ -257,6 +257,17 @@ class Ring(ABC):
         flat = np.swapaxes(d, -1, -2).reshape((-1, d.shape[-1] * d.shape[-2]))
         out = self.combine(flat, m)
         return out.reshape((*lead, *out.shape[1:]))
+
+    def mult_cold_many(
+        self,
+        cs: Sequence[Elems],
+        base: int,
+        count: int,
+        balanced: bool,
+        ms: Sequence[Elems],
+    ) -> list[Elems]:
+        """``mult_cold(cs[i], …, ms[i])`` for every i; fused where the ring can."""
+        return [self.mult_cold(c, base, count, balanced, m) for c, m in zip(cs, ms, strict=True)]
 
     @property
     def prefers_packed(self) -> bool:
@@ -1116,6 +1127,49 @@ class LimbRing(Ring):
         else:
             out = self._reduce(w.reshape(n_ct, cols, K), bits)
         return out.reshape((*lead, cols, K))
+
+    def mult_cold_many(
+        self,
+        cs: Sequence[Elems],
+        base: int,
+        count: int,
+        balanced: bool,
+        ms: Sequence[Elems],
+    ) -> list[Elems]:
+        # With the compiled kernels, one digit decomposition and one reduction serve every
+        # product of the batch: at N = 10 a product's own arithmetic is a few µs, and the
+        # fixed cost of those two steps was most of each ×_C.
+        if not kernels.enabled() or len(cs) < 2:
+            return super().mult_cold_many(cs, base, count, balanced, ms)
+        rows, cols, K = ms[0].shape[-3:]
+        if any(m.shape[-3:] != (rows, cols, K) for m in ms) or any(
+            c.shape[-2:] != (cols, K) for c in cs
+        ):
+            return super().mult_cold_many(cs, base, count, balanced, ms)
+        leads = [c.shape[:-2] for c in cs]
+        sizes = [math.prod(lead) for lead in leads]
+        every = np.concatenate([c.reshape(-1, cols, K) for c in cs])
+        d = self.digits(every, base, count, balanced)  # (M, C, l)
+        flat = np.swapaxes(d, -1, -2).reshape(-1, rows)
+        dmax = max(int(flat.max()), -int(flat.min())) if flat.size else 0
+        if rows * max(dmax, 1) * LIMB_MASK >= 1 << 62:
+            raise ParameterError(f"×_C with digits up to {dmax} over {rows} rows overflows")
+        w16 = np.empty((flat.shape[0], cols * K), dtype=np.int64)
+        at = 0
+        for m, size in zip(ms, sizes, strict=True):
+            u = np.ascontiguousarray(m if m.dtype == np.uint16 else m.astype(np.uint16))
+            w16[at : at + size] = kernels.limb_gemv(
+                u.reshape(rows, cols * K), flat[at : at + size], dmax
+            )
+            at += size
+        bits = (rows * max(dmax, 1) * LIMB_MASK).bit_length() + 1
+        red = self._reduce(w16.reshape(-1, cols, K), bits)
+        out: list[Elems] = []
+        at = 0
+        for lead, size in zip(leads, sizes, strict=True):
+            out.append(red[at : at + size].reshape((*lead, cols, K)))
+            at += size
+        return out
 
     @property
     def prefers_packed(self) -> bool:
