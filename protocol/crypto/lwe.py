@@ -360,16 +360,20 @@ class Context:
         The matrix is read once for the whole batch, so an Enc2 that several products share
         (z̃ for both ē and μ̄) costs little more than one product.
         """
+        self._check_shared(m1, c2)
+        packed = m1._forms.get(self._tag)
+        if packed is not None:
+            return Ciphertext(self.params, self._mult_packed(c2.data, packed))
+        return Ciphertext(self.params, self._mult_cold(c2.data, m1.data))
+
+    def _check_shared(self, m1: Enc2Ciphertext, c2: Ciphertext) -> None:
+        """Operands of a shared ×_C: well-formed, and the multiplier encrypts one integer."""
         self._check_ct2(m1)
         self._check_ct(c2)
         if m1.shape != ():
             raise CiphertextShapeError(
                 f"a shared multiplier must encrypt one integer, got message shape {m1.shape}"
             )
-        packed = m1._forms.get(self._tag)
-        if packed is not None:
-            return Ciphertext(self.params, self._mult_packed(c2.data, packed))
-        return Ciphertext(self.params, self._mult_cold(c2.data, m1.data))
 
     def mult_many(self, pairs: Sequence[tuple[Enc2Ciphertext, Ciphertext]]) -> list[Ciphertext]:
         """:meth:`mult_shared` of every (multiplier, ciphertexts) pair, as one batch.
@@ -382,12 +386,7 @@ class Context:
         where: list[int] = []
         out: list[Ciphertext | None] = []
         for m1, c2 in pairs:
-            self._check_ct2(m1)
-            self._check_ct(c2)
-            if m1.shape != ():
-                raise CiphertextShapeError(
-                    f"a shared multiplier must encrypt one integer, got message shape {m1.shape}"
-                )
+            self._check_shared(m1, c2)
             packed = m1._forms.get(self._tag)
             if packed is not None:
                 out.append(Ciphertext(self.params, self._mult_packed(c2.data, packed)))
