@@ -519,11 +519,13 @@ class AgentDaemon:
             mode=config.mode,
             rng=rng,
             estimator=scenario.estimator,
-            pool_capacity=auto_pool_capacity(self.law, self.params, config.pool_capacity),
         )
         refresh: Callable[[], None] | None = getattr(rng, "refresh", None)
         if refresh is not None:
             refresh()  # key and evaluation keys made: from now on, fresh randomness only
+        pool_capacity = auto_pool_capacity(self.law, self.params, config.pool_capacity)
+        if pool_capacity > 0:
+            self.agent.start_pool(pool_capacity)  # from the fresh stream (see start_pool)
         self.shadow = PlainAgentController(self.law, estimator=scenario.estimator)
         self.labels = {e.edge: e.label for e in self.law.edges}
         self.eval_keys = eval_keys_to_wire(self.agent.eval_keys)

@@ -128,14 +128,6 @@ class EncryptedAgent:
         self._rng = rng or CryptoRng()
         self._sk = self.ctx.keygen(self._rng)
         self.pool: ZeroPool | None = None
-        if pool_capacity > 0:
-            self.pool = ZeroPool(
-                self.ctx,
-                self._sk,
-                capacity=pool_capacity,
-                rng=self._rng.spawn("pool"),
-                batch=self.enc2_per_step,
-            )
         gains, enc = law.gains, self.encoding
         c1_bar, self._s_c1 = quantize_log(np.array([gains.c1]), enc.sp_gain)
         c2_bar, self._s_c2 = quantize_log(np.array([gains.c2]), enc.sp_gain)
@@ -157,6 +149,26 @@ class EncryptedAgent:
         self.decrypt_errors = 0
         self.noise_bits_used_max = 0.0
         self.steps = 0
+        # Last: the key and the evaluation keys are the same whether or not a pool runs.
+        if pool_capacity > 0:
+            self.start_pool(pool_capacity)
+
+    def start_pool(self, capacity: int) -> None:
+        """Precompute up to ``capacity`` Enc2 zero blocks in a background thread.
+
+        The pool's stream is spawned from the agent's stream *now*: an agent whose stream is
+        deterministic at first (a key file's seed) starts its pool only once that stream is
+        fresh, or every restart would hand out the same encryptions of zero again.
+        """
+        if self.pool is not None:
+            raise RuntimeError("the agent's zero pool is already running")
+        self.pool = ZeroPool(
+            self.ctx,
+            self._sk,
+            capacity=capacity,
+            rng=self._rng.spawn("pool"),
+            batch=self.enc2_per_step,
+        )
 
     def __repr__(self) -> str:
         return f"EncryptedAgent(agent={self.law.agent + 1}, params={self.params.name!r})"

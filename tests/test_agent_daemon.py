@@ -407,3 +407,30 @@ def test_auto_pool_holds_two_steps_within_64_mib(
     assert got * block <= 64 * 1024 * 1024
     assert auto_pool_capacity(law, params, 0) == 0  # an explicit count wins, 0 turns it off
     assert auto_pool_capacity(law, params, 5) == 5
+
+
+def test_a_restart_from_a_key_file_keeps_the_key_set_but_not_the_pooled_masks(
+    session: zenoh.Session, tmp_path: Path
+) -> None:
+    # The zero pool runs by default; it must not change the key a key file gives, and its
+    # encryptions of zero must not repeat across restarts (that would leak m - m').
+    key_file = tmp_path / "agent1.key"
+    m = make_world(paper_scenario()).measure()[0]
+    ids, zs = [], []
+    for pool in (None, None, 0):
+        cfg = AgentConfig(agent_id=0, key_file=key_file, pool_capacity=pool)
+        daemon = AgentDaemon(session, cfg)
+        try:
+            ids.append(daemon.key_set_id)
+            if pool is None:
+                assert daemon.agent.pool is not None
+                assert daemon.agent.pool.wait_filled(6, timeout=30.0)
+                inputs, _ = daemon.agent.prepare(m)
+                assert daemon.agent.pool.misses == 0  # these Enc2 came from the pool
+                zs.append(inputs[0].z.data.tobytes())
+            else:
+                assert daemon.agent.pool is None
+        finally:
+            daemon.close()
+    assert ids[0] == ids[1] == ids[2]
+    assert zs[0] != zs[1]
