@@ -154,7 +154,9 @@ def agent_rng(agent_id: int, *, seed: int | None, key_seed: bytes | None) -> Cry
     """The agent's random stream: from its key file, from a test seed, or fresh from the OS.
 
     With ``seed`` the stream is the one ``heform simulate --seed`` gives agent ``agent_id``
-    (root.spawn per agent in order), so the live run is comparable bit for bit.
+    (root.spawn per agent in order): the same key and evaluation keys, so the live run's
+    decrypted integers are those of the in-process run. (Its ciphertexts differ once the zero
+    pool, which the in-process run does not use, draws from its own stream.)
     """
     if key_seed is not None:
         from agent_client.keyfile import KeyThenFreshRng
