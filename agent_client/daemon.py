@@ -739,6 +739,7 @@ class AgentDaemon:
             "latency_samples_ms": [round(x, 4) for x in lat],
             "compute_ms_p50": percentile(m.compute_ms, 50),
             "compute_ms_p99": percentile(m.compute_ms, 99),
+            "cpu_s": round(time.process_time(), 3),  # this process (pool thread included)
             "mu_hat_final": {self.labels[k]: v for k, v in self.agent.mu_hat().items()},
             "mu_hat_plain_final": {self.labels[k]: v for k, v in self.shadow.mu_hat().items()},
             "mu_hat_max_abs_diff_vs_plain": m.mu_hat_max_abs_diff_vs_plain,

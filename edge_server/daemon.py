@@ -334,7 +334,16 @@ class EdgeMetrics:
                 "service_ms_p50": percentile(sv, 50),
                 "service_ms_p99": percentile(sv, 99),
                 "queue_depth_max": self.queue_depth_max,
+                "cpu_s": _cpu_seconds(),
             }
+
+
+def _cpu_seconds() -> float:
+    """CPU time of this process (every thread) and of its reaped children (worker processes)."""
+    import resource
+
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return round(time.process_time() + kids.ru_utime + kids.ru_stime, 3)
 
 
 def percentile(values: list[float], q: float) -> float | None:

@@ -520,6 +520,7 @@ class SimProcess:
             "lidar_misses": int(getattr(self.world, "lidar_misses", 0)),
             "overruns": self.overruns,
             "wall_time_s": time.monotonic() - started,
+            "cpu_s": round(time.process_time(), 3),  # this process, every thread
             # one row per step t = 0…steps (the last after the final command), edges in order
             "distance_error_trace": self.error_trace,
         }

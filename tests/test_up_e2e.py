@@ -64,6 +64,15 @@ def test_lockstep_run_converges_like_the_in_process_simulation(tmp_path: Path) -
         assert isinstance(out[key], float)
     assert set(out["exit_codes"].values()) == {0}
     assert len(out["exit_codes"]) == 6  # router, edge, 3 agents, sim
+    # CPU seconds by role: measured, and no more than the cores could give over the run.
+    cores = os.cpu_count() or 1
+    cpu = out["cpu_s"]
+    assert set(cpu) == {"edge", "world", "agents"}
+    assert 0 < cpu["edge"] <= cores * out["wall_time_s"]
+    assert 0 < cpu["world"] <= cores * out["wall_time_s"]
+    assert all(a["cpu_s"] > 0 for a in out["agents"])
+    assert cpu["agents"] == pytest.approx(sum(a["cpu_s"] for a in out["agents"]), abs=1e-6)
+    assert cpu["agents"] <= 3 * cores * out["wall_time_s"]
     assert rrd.is_file() and rrd.stat().st_size > 0
     # The per-step trace: t = 0…300, ends where the run's final metrics end.
     trace = json.loads(trace_file.read_text())

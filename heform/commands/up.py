@@ -41,7 +41,9 @@ SIM_READY_S: Final[float] = 60.0
 # After the world ends the run, agents acknowledge and exit within this bound.
 AGENTS_EXIT_S: Final[float] = 30.0
 # The world's state fields copied into the run's JSON besides the summary keys.
-SIM_STATE_KEYS: Final[tuple[str, ...]] = ("completed", "held_steps", "overruns", "wall_time_s")
+SIM_STATE_KEYS: Final[tuple[str, ...]] = (
+    "completed", "held_steps", "overruns", "wall_time_s", "cpu_s",
+)  # fmt: skip
 # Lines of a failed child's log shown on stderr.
 LOG_TAIL_LINES: Final[int] = 30
 
@@ -182,6 +184,22 @@ def merge_trace(
                 vals.append(cur)
             series[f"mu_hat/{lab}"] = vals
     return {"ts": ts, "steps": max(0, n - 1), "trace": series}
+
+
+def _cpu_by_role(
+    edge: dict[str, Any] | None, agents: list[dict[str, Any] | None], state: dict[str, Any] | None
+) -> dict[str, float | None]:
+    """CPU seconds each kind of process used over the run, start-up included (None: no report).
+
+    A steadier figure than missed deadlines on a host whose speed swings: the work is the
+    same from run to run, the waiting is not. The router reports nothing.
+    """
+    reported = [a["cpu_s"] for a in agents if a is not None and a.get("cpu_s") is not None]
+    return {
+        "edge": None if edge is None else edge.get("cpu_s"),
+        "world": None if state is None else state.get("cpu_s"),
+        "agents": round(sum(reported), 3) if reported else None,
+    }
 
 
 def _agent_brief(a: dict[str, Any]) -> dict[str, Any]:
@@ -543,6 +561,7 @@ def _finish(
             "edge": read_json(files.edge_metrics),
             "agents": [None if a is None else _agent_brief(a) for a in agents],
             "sim": None if state is None else {k: state.get(k) for k in SIM_STATE_KEYS},
+            "cpu_s": _cpu_by_role(read_json(files.edge_metrics), agents, state),
         }
     )
     if args.trace_out is not None:
