@@ -240,8 +240,8 @@ def test_lockstep_is_deterministic_and_matches_in_process_run(router: str, tmp_p
 
         state, _ = lockstep_run(router, tmp_path, name, policy, "--duration", "3.0", "--seed", "7")
         results.append(state)
-    # Fleet names differ by design; timing and re-send counts are not part of the trajectory.
-    varying = {"fleet", "wall_time_s", "commands_received"}
+    # Fleet names differ by design; timing, CPU and re-send counts are not the trajectory.
+    varying = {"fleet", "wall_time_s", "commands_received", "cpu_s"}
     a, b = ({k: v for k, v in s.items() if k not in varying} for s in results)
     assert a == b
     reference = run(scenario, "plain", "pymunk", 7)
