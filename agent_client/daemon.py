@@ -36,7 +36,6 @@ from protocol.codec import decode, encode
 from protocol.control import dataflow as df
 from protocol.control.law import AgentLaw, AgentMeasurement, PlainAgentController
 from protocol.crypto.params import ParamSet, get_preset
-from protocol.crypto.ring import make_ring
 from protocol.crypto.rng import CryptoRng
 from protocol.messages import (
     EVAL_KEY_ORDER,
@@ -56,6 +55,7 @@ from protocol.wire import (
     ProtocolError,
     block_from_ciphertext,
     ciphertext_from_block,
+    wire_width,
 )
 
 if TYPE_CHECKING:
@@ -394,7 +394,7 @@ def auto_pool_capacity(law: AgentLaw, params: ParamSet, requested: int | None) -
     if requested is not None:
         return requested
     per_step = 3 * len(law.edges)
-    block = make_ring(params.q).width * params.rows * (params.n + 1)
+    block = wire_width(params.q) * params.rows * (params.n + 1)  # bytes of one stored Enc2
     fits = AUTO_POOL_MAX_BYTES // max(1, block)
     return max(0, min(AUTO_POOL_STEPS * per_step, fits))
 

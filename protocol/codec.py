@@ -42,7 +42,7 @@ from protocol.messages import (
     Message,
 )
 from protocol.unpack import Limits, UnpackError, unpack
-from protocol.wire import PROTOCOL_VERSION, ErrorCode, ProtocolError, WireModel
+from protocol.wire import PROTOCOL_VERSION, ErrorCode, ProtocolError, WireModel, field_names
 
 __all__ = [
     "MAX_ARRAY_LEN",
@@ -116,16 +116,7 @@ def _tag_of(cls: type[WireModel]) -> str:
 
 
 # -- encoding -------------------------------------------------------------------------------
-#: field names of each model class in declaration order (looked up once per class)
-_FIELDS: dict[type, tuple[str, ...]] = {}
 _PLAIN: Final = frozenset((bool, int, float, str, bytes, type(None)))
-
-
-def _fields(cls: type[BaseModel]) -> tuple[str, ...]:
-    names = _FIELDS.get(cls)
-    if names is None:
-        names = _FIELDS[cls] = tuple(cls.model_fields)
-    return names
 
 
 def _to_wire(value: object, big: list[int] | None = None) -> object:
@@ -139,7 +130,7 @@ def _to_wire(value: object, big: list[int] | None = None) -> object:
             big.append(len(value))  # type: ignore[arg-type]
         return value
     if isinstance(value, BaseModel):
-        return {name: _to_wire(getattr(value, name), big) for name in _fields(t)}  # type: ignore[arg-type]
+        return {name: _to_wire(getattr(value, name), big) for name in field_names(t)}  # type: ignore[arg-type]
     if isinstance(value, Enum):
         return _to_wire(value.value, big)
     if isinstance(value, tuple | list):

@@ -62,6 +62,7 @@ __all__ = [
     "block_from_ciphertext",
     "ciphertext_from_block",
     "context_for",
+    "field_names",
     "wire_width",
 ]
 
@@ -247,8 +248,16 @@ BlockData = Annotated[
 ]
 
 
-#: field names per wire model class (pydantic's model_fields is a descriptor: look it up once)
+#: field names per model class (pydantic's model_fields is a descriptor: look it up once)
 _FIELD_NAMES: dict[type, tuple[str, ...]] = {}
+
+
+def field_names(cls: type[BaseModel]) -> tuple[str, ...]:
+    """A model class's field names in declaration order (the wire's field order)."""
+    names = _FIELD_NAMES.get(cls)
+    if names is None:
+        names = _FIELD_NAMES[cls] = tuple(cls.model_fields)
+    return names
 
 
 class WireModel(BaseModel):
@@ -271,10 +280,7 @@ class WireModel(BaseModel):
     def _wire_fields(cls, data: object, info: ValidationInfo) -> object:
         """On the wire every field must be present (nil-able ones as nil)."""
         if info.context and info.context.get("wire") and isinstance(data, dict):
-            names = _FIELD_NAMES.get(cls)
-            if names is None:
-                names = _FIELD_NAMES[cls] = tuple(cls.model_fields)
-            missing = [name for name in names if name not in data]
+            missing = [name for name in field_names(cls) if name not in data]
             if missing:
                 raise _custom(
                     "missing_field", f"missing field(s) {', '.join(missing)} in {cls.__name__}"

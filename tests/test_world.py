@@ -117,6 +117,23 @@ def test_lidar_scan_hits_and_ranges() -> None:
     assert fix.range == pytest.approx(1.0, abs=1e-9) and fix.bearing == pytest.approx(0, abs=1e-9)
 
 
+def _assert_culled_scan_is_the_full_one(
+    space: pymunk.Space,
+    me: pymunk.Body,
+    me_filter: pymunk.ShapeFilter,
+    cfg: LidarConfig,
+    seed: int,
+    ids: dict[pymunk.Body, int],
+) -> None:
+    """Culled and all-rays scans of one robot, with the same noise draws, agree exactly."""
+    scans = []
+    for cull in (True, False):
+        lidar = Lidar(cfg, seed=seed)  # the same noise draws for both
+        scans.append(lidar.scan(space, me, me_filter, lambda b: ids.get(b, -1), cull=cull))
+    np.testing.assert_array_equal(scans[0].ranges, scans[1].ranges)
+    np.testing.assert_array_equal(scans[0].hit, scans[1].hit)
+
+
 @pytest.mark.parametrize("seed", range(6))
 def test_culled_scan_equals_casting_every_ray(seed: int) -> None:
     """Rays cast only toward shapes in range give the very scan of casting all of them."""
@@ -131,12 +148,7 @@ def test_culled_scan_equals_casting_every_ray(seed: int) -> None:
     cfg = LidarConfig(n_rays=360, max_range=3.0, sigma=0.01 if seed % 2 else 0.0)
     for me in bodies:
         me_filter = next(iter(me.shapes)).filter
-        scans = []
-        for cull in (True, False):
-            lidar = Lidar(cfg, seed=seed)  # the same noise draws for both
-            scans.append(lidar.scan(space, me, me_filter, lambda b: ids.get(b, -1), cull=cull))
-        np.testing.assert_array_equal(scans[0].ranges, scans[1].ranges)
-        np.testing.assert_array_equal(scans[0].hit, scans[1].hit)
+        _assert_culled_scan_is_the_full_one(space, me, me_filter, cfg, seed, ids)
 
 
 @pytest.mark.parametrize("seed", range(8))
@@ -151,12 +163,7 @@ def test_disc_scan_equals_pymunks_own_casts_bit_for_bit(seed: int) -> None:
         me_filter = next(iter(me.shapes)).filter
         found = space.point_query(me.position, cfg.max_range, me_filter)
         analytic += lidar_module._discs(found, me.position) is not None
-        scans = []
-        for cull in (True, False):
-            lidar = Lidar(cfg, seed=seed)  # the same noise draws for both
-            scans.append(lidar.scan(space, me, me_filter, lambda b: ids.get(b, -1), cull=cull))
-        np.testing.assert_array_equal(scans[0].ranges, scans[1].ranges)
-        np.testing.assert_array_equal(scans[0].hit, scans[1].hit)
+        _assert_culled_scan_is_the_full_one(space, me, me_filter, cfg, seed, ids)
     assert analytic >= 6  # most robots took the all-rays-at-once path
 
 

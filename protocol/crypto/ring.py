@@ -1077,6 +1077,8 @@ class LimbRing(Ring):
         return x if x.dtype == np.uint16 else x.astype(np.uint16)
 
     def mult_cold(self, c: Elems, base: int, count: int, balanced: bool, m: Elems) -> Elems:
+        if kernels.enabled():
+            return self._kernel_products([c], base, count, balanced, [m])[0]
         rows, cols, K = m.shape[-3:]
         lead = c.shape[:-2]
         d = self.digits(c, base, count, balanced)  # (..., C, l)
@@ -1084,13 +1086,6 @@ class LimbRing(Ring):
         n_ct = flat.shape[0]
         dmax = max(int(flat.max()), -int(flat.min())) if flat.size else 0
         u = np.ascontiguousarray(m if m.dtype == np.uint16 else m.astype(np.uint16))
-        if kernels.enabled():
-            # Limbs times digits where they lie: Σ d·limb < R·dmax·2^16 fits int64.
-            if rows * max(dmax, 1) * LIMB_MASK >= 1 << 62:
-                raise ParameterError(f"×_C with digits up to {dmax} over {rows} rows overflows")
-            w16 = kernels.limb_gemv(u.reshape(rows, cols * K), flat, dmax)
-            bits = (rows * max(dmax, 1) * LIMB_MASK).bit_length() + 1
-            return self._reduce(w16.reshape(n_ct, cols, K), bits).reshape((*lead, cols, K))
         # Two limbs per float halve the conversions, while Σ d·word still fits int64 and
         # one-bit digit pieces keep the float sums exact.
         if K % 2 == 0 and rows * dmax * _WORD_MASK < 1 << 62 and rows * 2 * _WORD_MASK < _EXACT:
@@ -1136,22 +1131,38 @@ class LimbRing(Ring):
         balanced: bool,
         ms: Sequence[Elems],
     ) -> list[Elems]:
-        # With the compiled kernels, one digit decomposition and one reduction serve every
-        # product of the batch: at N = 10 a product's own arithmetic is a few µs, and the
-        # fixed cost of those two steps was most of each ×_C.
-        if not kernels.enabled() or len(cs) < 2:
+        if not cs or not kernels.enabled():
             return super().mult_cold_many(cs, base, count, balanced, ms)
         rows, cols, K = ms[0].shape[-3:]
         if any(m.shape[-3:] != (rows, cols, K) for m in ms) or any(
             c.shape[-2:] != (cols, K) for c in cs
         ):
             return super().mult_cold_many(cs, base, count, balanced, ms)
+        return self._kernel_products(cs, base, count, balanced, ms)
+
+    def _kernel_products(
+        self,
+        cs: Sequence[Elems],
+        base: int,
+        count: int,
+        balanced: bool,
+        ms: Sequence[Elems],
+    ) -> list[Elems]:
+        """×_C of cs[i] (..., C, K) with matrix ms[i] (R, C, K) by the compiled kernels.
+
+        One digit decomposition and one reduction serve every product of the batch: at
+        N = 10 a product's own arithmetic is a few µs, and the fixed cost of those two steps
+        was most of each ×_C. Limbs are multiplied by digits where they lie.
+        """
+        rows, cols, K = ms[0].shape[-3:]
         leads = [c.shape[:-2] for c in cs]
         sizes = [math.prod(lead) for lead in leads]
-        every = np.concatenate([c.reshape(-1, cols, K) for c in cs])
+        flats = [c.reshape(-1, cols, K) for c in cs]
+        every = flats[0] if len(flats) == 1 else np.concatenate(flats)
         d = self.digits(every, base, count, balanced)  # (M, C, l)
-        flat = np.swapaxes(d, -1, -2).reshape(-1, rows)
+        flat = np.swapaxes(d, -1, -2).reshape(-1, rows)  # digit-major: the row order of R
         dmax = max(int(flat.max()), -int(flat.min())) if flat.size else 0
+        # Σ d·limb < R·dmax·2^16 must fit int64.
         if rows * max(dmax, 1) * LIMB_MASK >= 1 << 62:
             raise ParameterError(f"×_C with digits up to {dmax} over {rows} rows overflows")
         w16 = np.empty((flat.shape[0], cols * K), dtype=np.int64)
