@@ -84,6 +84,11 @@ RESEND_AFTER_S: Final[float] = 1.0
 MAX_STEP_ATTEMPTS: Final[int] = 3
 # Granularity of every wait: how fast SIGINT/SIGTERM is noticed at worst.
 POLL_S: Final[float] = 0.05
+#: round trips on a made-up measurement between registering and declaring the agent ready:
+#: the first two large puts of a zenoh session and the edge's first requests pay one-off
+#: costs (buffers, routes, first calls) of 50–150 ms on a loaded 2-core host
+WARM_UP_ROUNDS: Final[int] = 2
+WARM_UP_TIMEOUT_S: Final[float] = 5.0
 #: per-step μ̂ kept for the metrics JSON (an hour at 10 Hz; longer runs keep the first hour)
 TRACE_MAX_STEPS: Final[int] = 36_000
 # Microseconds since the epoch start the sequence: a restarted agent (same key file, same key
@@ -222,6 +227,8 @@ class EdgeClient:
         self._step_pub = session.declare_publisher(
             K.step_key(fleet, agent_id), express=True, **opts
         )
+        # The faults model a lossy control loop: warm-up steps go around them (raw_step_pub).
+        self._raw_step_pub = self._step_pub
         self._step_pub = wrap(self._step_pub, faults)  # --drop-rate / --delay-ms, if asked
         self._reg_pub = session.declare_publisher(K.register_key(fleet, agent_id), **opts)
 
@@ -325,6 +332,7 @@ class EdgeClient:
         until: float,
         stop: threading.Event | None = None,
         resend_after: float | None = None,
+        faults: bool = True,
     ) -> StepResult | ErrorMessage | None:
         """Publish a step and wait until ``until`` (monotonic) for its result or error.
 
@@ -332,14 +340,16 @@ class EdgeClient:
         seconds of silence, then after twice as long, and so on: a request lost in a replica
         handover is answered by the new owner instead of costing the whole deadline. The edge
         computes a seq once; DUPLICATE_SEQ for a re-sent seq only says it is under way.
+        ``faults=False`` sends around the injected faults (warm-up steps).
         """
+        pub = self._step_pub if faults else self._raw_step_pub
         with self.box.cond:
             self.box.waiting.add(seq)
         resent = 0
         wait = resend_after
         next_send = None if wait is None else time.monotonic() + wait
         try:
-            self._step_pub.put(payload)
+            pub.put(payload)
             with self.box.cond:
                 while True:
                     res = self.box.results.pop(seq, None)
@@ -356,7 +366,7 @@ class EdgeClient:
                         resent += 1
                         self.box.resent += 1
                         log.info("seq %d: no reply after %.1f s; sending it again", seq, wait)
-                        self._step_pub.put(payload)
+                        pub.put(payload)
                         wait *= 2
                         next_send = now + wait
                         continue
@@ -419,6 +429,8 @@ class AgentConfig:
     register_timeout_s: float = DEFAULT_REGISTER_TIMEOUT_S
     #: Enc2 zero blocks precomputed between steps; None: :data:`AUTO_POOL_STEPS` steps' worth
     pool_capacity: int | None = None
+    #: round trips made (and thrown away) before the agent declares itself ready
+    warm_up_rounds: int = WARM_UP_ROUNDS
     metrics_out: Path | None = None
     faults: FaultConfig | None = None
 
@@ -475,6 +487,8 @@ class AgentMetrics:
     skipped_measurements: int = 0
     repeated_measurements: int = 0
     registrations: int = 0
+    #: round-trip time of each warm-up step (None: no answer within WARM_UP_TIMEOUT_S)
+    warm_up_ms: list[float | None] = field(default_factory=list)
     errors: dict[str, int] = field(default_factory=dict)
     mu_hat_max_abs_diff_vs_plain: float = 0.0
     last_t: int | None = None
@@ -550,6 +564,7 @@ class AgentDaemon:
         self._last_u = np.zeros(2)
         self._edge_appeared = threading.Event()
         self._edge_watch: Any = None
+        self._alive_token: Any = None
 
     # -- registration ------------------------------------------------------------------------
     def register(self, timeout_s: float | None = None) -> RegisterAck:
@@ -562,6 +577,65 @@ class AgentDaemon:
         )
         self.metrics.registrations += 1
         return ack
+
+    def warm_up(self, rounds: int | None = None) -> list[float | None]:
+        """Round trips on a made-up measurement before the first real one; returns their ms.
+
+        The first large puts of a zenoh session, the router's first routes and the edge's
+        first requests from this agent cost far more than later ones; on a loaded host they
+        made every agent miss its step-0 deadline. The request is a normal encrypted step,
+        indistinguishable to the edge (fresh encryptions of the neighbours at their desired
+        distances, the current μ̂ state); its result is dropped, so no state advances.
+        """
+        rel = {}
+        edges = self.law.edges
+        for k, e in enumerate(edges):
+            a = 2.0 * math.pi * k / len(edges)
+            rel[e.neighbour] = (e.desired_distance * math.cos(a), e.desired_distance * math.sin(a))
+        m = AgentMeasurement.from_mapping(self.config.agent_id, rel)
+        times: list[float | None] = []
+        for _ in range(self.config.warm_up_rounds if rounds is None else rounds):
+            if self.stop.is_set():
+                break
+            inputs, _private = self.agent.prepare(m)
+            seq = self._next_seq()
+            payload = encode(
+                StepRequest(
+                    agent_id=self.config.agent_id,
+                    key_set_id=self.key_set_id,
+                    seq=seq,
+                    mode=self.config.mode,
+                    edges=inputs_to_wire(inputs),
+                )
+            )
+            sent = time.perf_counter()
+            until = time.monotonic() + WARM_UP_TIMEOUT_S
+            reply = self.edge.request(payload, seq, until=until, stop=self.stop, faults=False)
+            rtt = 1000.0 * (time.perf_counter() - sent) if reply is not None else None
+            times.append(rtt)
+            if reply is None:
+                # Not fatal, and another round would wait as long again: the real steps
+                # meet whatever is wrong (and re-register or resync) as they would anyway.
+                log.warning("warm-up step: no answer within %.0f s; going on", WARM_UP_TIMEOUT_S)
+                break
+            if isinstance(reply, ErrorMessage):
+                log.warning("warm-up step: edge says %s; going on", reply.code.value)
+                if reply.code in RESYNC_CODES:
+                    self._resync_seq()
+        pool = self.agent.pool
+        if pool is not None:  # the warm-up drew on it: step 0 should find it full again
+            pool.wait_filled(pool.capacity, WARM_UP_TIMEOUT_S)
+        self.metrics.warm_up_ms.extend(times)
+        if times:
+            shown = ", ".join("-" if t is None else f"{t:.1f}" for t in times)
+            log.info("warm-up round trips: %s ms", shown)
+        return times
+
+    def announce_ready(self) -> None:
+        """Declare this agent's liveliness token: registered, warmed up, ready to step."""
+        if self._alive_token is None:
+            key = K.agent_alive_key(self.config.fleet, self.config.agent_id)
+            self._alive_token = self.session.liveliness().declare_token(key)
 
     def watch_edges(self) -> None:
         """Re-register early when an edge (re)appears (liveliness), saving a refused step."""
@@ -729,6 +803,7 @@ class AgentDaemon:
             "skipped_measurements": m.skipped_measurements,
             "repeated_measurements": m.repeated_measurements,
             "registrations": m.registrations,
+            "warm_up_ms": [None if t is None else round(t, 3) for t in m.warm_up_ms],
             "edge_errors": dict(m.errors),
             "late_results": self.edge.box.late,
             "late_errors": self.edge.box.late_errors,
@@ -766,10 +841,11 @@ class AgentDaemon:
         tmp.replace(path)
 
     def close(self) -> None:
-        """Release the edge client, the liveliness watch and the agent's pool."""
-        if self._edge_watch is not None:
-            with contextlib.suppress(Exception):
-                self._edge_watch.undeclare()
+        """Release the edge client, the liveliness watch and token, and the agent's pool."""
+        for entity in (self._alive_token, self._edge_watch):
+            if entity is not None:
+                with contextlib.suppress(Exception):
+                    entity.undeclare()
         self.edge.close()
         self.agent.close()
 

@@ -7,6 +7,7 @@ Layout (``{id}`` is the 0-based agent id in decimal, no leading zeros)::
     heform/{fleet}/agent/{id}/step           agent → edge   StepRequest
     heform/{fleet}/agent/{id}/result         edge → agent   StepResult
     heform/{fleet}/agent/{id}/error          edge → agent   ErrorMessage
+    heform/{fleet}/agent/{id}/alive          agent          liveliness token (no payload)
     heform/{fleet}/edge/{edge_id}/alive      edge           liveliness token (no payload)
     heform/{fleet}/edge/{edge_id}/status     edge → anyone  EdgeStatus
 
@@ -15,7 +16,9 @@ stands for each robot's own on-board link and lives on ``heform-sim/**``
 (:mod:`protocol.sim_messages`), so that ``heform/**`` never carries a plaintext measurement.
 
 The edge subscribes to ``heform/{fleet}/agent/*/register`` and ``…/agent/*/step``; agents
-watch ``heform/{fleet}/edge/*/alive`` to learn when an edge appears or vanishes.
+watch ``heform/{fleet}/edge/*/alive`` to learn when an edge appears or vanishes. An agent
+declares its own token once it is registered and its first round trips are done: ready to
+keep its deadlines (``heform up`` starts the world when every agent's token is there).
 
 >>> step_key("lab", 2)
 'heform/lab/agent/2/step'
@@ -45,6 +48,8 @@ __all__ = [
     "PREFIX",
     "AgentKey",
     "EdgeKey",
+    "agent_alive_key",
+    "agent_alive_pattern",
     "agent_key",
     "edge_alive_key",
     "edge_alive_pattern",
@@ -71,7 +76,7 @@ _FLEET_RE: Final = re.compile(FLEET_PATTERN)
 _EDGE_ID_RE: Final = re.compile(EDGE_ID_PATTERN)
 _AGENT_ID_RE: Final = re.compile(r"^(0|[1-9][0-9]{0,4})$")
 
-AgentChannel = Literal["register", "register_ack", "step", "result", "error"]
+AgentChannel = Literal["register", "register_ack", "step", "result", "error", "alive"]
 EdgeChannel = Literal["alive", "status"]
 AGENT_CHANNELS: Final[tuple[AgentChannel, ...]] = (
     "register",
@@ -79,6 +84,7 @@ AGENT_CHANNELS: Final[tuple[AgentChannel, ...]] = (
     "step",
     "result",
     "error",
+    "alive",
 )
 EDGE_CHANNELS: Final[tuple[EdgeChannel, ...]] = ("alive", "status")
 #: the message a payload on each agent/edge channel must decode to ("alive" has none)
@@ -166,6 +172,16 @@ def error_key(fleet: str, agent_id: int) -> str:
     return agent_key(fleet, agent_id, "error")
 
 
+def agent_alive_key(fleet: str, agent_id: int) -> str:
+    """An agent's liveliness token: registered, warmed up, ready for its first deadline."""
+    return agent_key(fleet, agent_id, "alive")
+
+
+def agent_alive_pattern(fleet: str) -> str:
+    """Every agent's liveliness token of a fleet (what ``heform up`` waits for)."""
+    return f"{PREFIX}/{validate_fleet(fleet)}/agent/*/alive"
+
+
 def register_pattern(fleet: str) -> str:
     """The edge's subscription to every agent's Register."""
     return f"{PREFIX}/{validate_fleet(fleet)}/agent/*/register"
@@ -238,6 +254,8 @@ def expected_type(key: object) -> type[WireModel]:
     text = str(key)
     parts = text.split("/")
     channel = parse_agent_key(text).channel if len(parts) > 2 and parts[2] == "agent" else None
+    if channel == "alive":
+        raise _malformed("liveliness tokens carry no message")
     if channel is None:
         edge_channel = parse_edge_key(text).channel
         if edge_channel == "alive":

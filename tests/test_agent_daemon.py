@@ -243,6 +243,119 @@ def test_a_lost_step_is_sent_again_within_a_long_deadline(session: zenoh.Session
     assert daemon.agent.decrypt_errors == 0
 
 
+class AnsweringEdge(LosesFirstCopyEdge):
+    """Answers every step at once (the real edge function, in the test process)."""
+
+    def _on_step(self, sample: zenoh.Sample) -> None:
+        from edge_server.daemon import compute_result
+        from protocol.messages import StepRequest
+
+        req = decode(sample.payload.to_bytes(), StepRequest)
+        self.steps += 1
+        keys, ps = self.keys[req.key_set_id]
+        result = compute_result(req, keys, ps, "fake")  # type: ignore[arg-type]
+        self.session.put(K.result_key(self.fleet, req.agent_id), encode(result))
+
+
+def _agent_tokens(session: zenoh.Session, fleet: str) -> list[str]:
+    replies = session.liveliness().get(K.agent_alive_pattern(fleet), timeout=2.0)
+    return sorted({str(r.ok.key_expr) for r in replies if r.ok is not None})
+
+
+def test_warm_up_round_trips_change_nothing_and_precede_the_token(
+    session: zenoh.Session,
+) -> None:
+    # Two seeded agents, one warmed up and one not: the warm-up's steps are answered and
+    # dropped, so the first real step decrypts the same integers: the same command exactly.
+    fleet = "warm"
+    edge = AnsweringEdge(session, fleet)
+    outs, daemons = [], []
+    try:
+        for rounds in (2, 0):
+            cfg = AgentConfig(agent_id=0, fleet=fleet, seed=5, warm_up_rounds=rounds)
+            daemon = AgentDaemon(session, cfg)
+            daemons.append(daemon)
+            daemon.register(timeout_s=10)
+            before = edge.steps
+            times = daemon.warm_up()
+            assert len(times) == rounds and all(t is not None and t > 0 for t in times)
+            assert edge.steps - before == rounds
+            assert daemon.metrics.steps == 0 and daemon.agent.steps == 0
+            assert daemon.agent.mu_hat() == {k: 0.0 for k in daemon.agent.mu_hat()}
+            assert _agent_tokens(session, fleet) == []  # not ready until announced
+            daemon.announce_ready()
+            wait_for(lambda: _agent_tokens(session, fleet) != [], 10, "agent token")
+            assert _agent_tokens(session, fleet) == [K.agent_alive_key(fleet, 0)]
+            m = make_world(daemon.scenario).measure()[0]
+            outs.append(daemon.step(0, m, time.perf_counter()))
+            daemon.close()
+            wait_for(lambda: _agent_tokens(session, fleet) == [], 10, "token gone")
+    finally:
+        for d in daemons:
+            d.close()
+        edge.close()
+    assert [o.status for o in outs] == ["ok", "ok"]
+    assert outs[0].u.tolist() == outs[1].u.tolist()
+    assert daemons[0].summary()["warm_up_ms"] == [
+        round(t, 3) for t in daemons[0].metrics.warm_up_ms
+    ]
+    assert daemons[1].summary()["warm_up_ms"] == []
+
+
+def test_the_cli_default_warm_up_is_the_agents() -> None:
+    import agent_client.daemon as D
+    from heform.commands import agent as command
+
+    assert command.WARM_UP_ROUNDS == D.WARM_UP_ROUNDS == AgentConfig(agent_id=0).warm_up_rounds
+
+
+def test_warm_up_steps_go_around_injected_faults(session: zenoh.Session) -> None:
+    # --drop-rate models a lossy control loop; the warm-up must neither be lost to it (a 5 s
+    # stall) nor count in its statistics.
+    from agent_client.faults import FaultConfig, fault_stats
+
+    fleet = "warm-faults"
+    edge = AnsweringEdge(session, fleet)
+    faults = FaultConfig(drop_rate=1.0, seed=0)
+    cfg = AgentConfig(agent_id=0, fleet=fleet, seed=2, deadline_ms=200.0, faults=faults)
+    daemon = AgentDaemon(session, cfg)
+    try:
+        daemon.register(timeout_s=10)
+        times = daemon.warm_up()
+        stats = fault_stats(daemon.edge._step_pub)
+        m = make_world(daemon.scenario).measure()[0]
+        out = daemon.step(0, m, time.perf_counter())
+    finally:
+        daemon.close()
+        edge.close()
+    assert len(times) == 2 and None not in times
+    assert stats is not None and stats["dropped"] == 0
+    assert out.missed  # the real step is dropped, as asked
+    after = fault_stats(daemon.edge._step_pub)
+    assert after is not None and after["dropped"] == 1
+
+
+def test_warm_up_without_an_answer_gives_up_after_one_round(
+    session: zenoh.Session, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import agent_client.daemon as D
+
+    monkeypatch.setattr(D, "WARM_UP_TIMEOUT_S", 0.3)
+    fleet = "warm-silent"
+    fake = AckOnlyEdge(session, fleet)
+    daemon = AgentDaemon(session, AgentConfig(agent_id=0, fleet=fleet, seed=1))
+    try:
+        daemon.register(timeout_s=10)
+        t0 = time.monotonic()
+        assert daemon.warm_up() == [None]
+        assert 0.25 <= time.monotonic() - t0 < 5.0
+    finally:
+        daemon.close()
+        fake.close()
+    assert fake.steps == 1
+    assert daemon.metrics.missed_deadlines == 0  # a warm-up is not a step
+
+
 def test_register_without_an_edge_times_out(session: zenoh.Session) -> None:
     cfg = AgentConfig(agent_id=1, fleet="no-edge", register_timeout_s=1.0, seed=1)
     daemon = AgentDaemon(session, cfg)
@@ -374,6 +487,8 @@ def test_agent_process_refuses_a_loose_key_file(router: str, tmp_path: Path) -> 
         (["--id", "7"], "7"),
         (["--pool-capacity", "-1"], "a pool capacity is >= 0"),
         (["--pool-capacity", "lots"], "expected a block count or auto"),
+        (["--warm-up", "-1"], "warm-up round trips are 0..50"),
+        (["--warm-up", "twice"], "expected a round-trip count"),
     ],
 )
 def test_agent_process_refuses_bad_configuration_before_connecting(

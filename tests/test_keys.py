@@ -11,6 +11,8 @@ from protocol.keys import (
     AGENT_CHANNELS,
     AgentKey,
     EdgeKey,
+    agent_alive_key,
+    agent_alive_pattern,
     agent_key,
     edge_alive_key,
     edge_alive_pattern,
@@ -56,6 +58,8 @@ def test_documented_layout() -> None:
     assert edge_status_pattern(f) == "heform/lab-1/edge/*/status"
     assert step_pattern(f) == "heform/lab-1/agent/*/step"
     assert register_pattern(f) == "heform/lab-1/agent/*/register"
+    assert agent_alive_key(f, 3) == "heform/lab-1/agent/3/alive"
+    assert agent_alive_pattern(f) == "heform/lab-1/agent/*/alive"
 
 
 def test_every_key_is_under_the_fleet_prefix() -> None:
@@ -164,6 +168,7 @@ def test_expected_types() -> None:
     assert expected_type(result_key("f", 1)) is StepResult
     assert expected_type(error_key("f", 1)) is ErrorMessage
     assert expected_type(edge_status_key("f", "e")) is EdgeStatus
-    for key in (edge_alive_key("f", "e"), "heform/f/sim/1/command", "nope"):
+    no_message = (edge_alive_key("f", "e"), agent_alive_key("f", 1))
+    for key in (*no_message, "heform/f/sim/1/command", "nope"):
         with pytest.raises(ProtocolError):
             expected_type(key)

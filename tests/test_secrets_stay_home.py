@@ -260,7 +260,12 @@ def test_no_secret_and_no_plaintext_crosses_the_edge_bus(tmp_path: Path) -> None
     assert set(by_type) <= {"register", "register_ack", "step", "result",
                                                "status", "error"}  # fmt: skip
     assert by_type.get("error", 0) == 0
-    assert all(K.parse_edge_key(t).channel == "alive" for t, _ in tokens)
+    # Tokens carry no payload: the edge's, and each agent's once it is warmed up.
+    edge_tokens = [t for t, _ in tokens if "/edge/" in t]
+    agent_tokens = {t for t, _ in tokens if "/agent/" in t}
+    assert len(edge_tokens) + sum(1 for t, _ in tokens if t in agent_tokens) == len(tokens)
+    assert all(K.parse_edge_key(t).channel == "alive" for t in edge_tokens)
+    assert agent_tokens == {K.agent_alive_key(FLEET, i) for i in range(3)}
     # 3. The sim link carried the plaintext, and only there (sanity of the search itself).
     sim_hay = b"\x00".join(p for _, p in sim)
     assert find_patterns(sim_hay, {k: v for k, v in patterns.items() if "float64 BE" in v})

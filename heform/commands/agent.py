@@ -19,6 +19,24 @@ EXIT_REGISTER: Final[int] = 3
 log = logging.getLogger("heform.agent")
 
 
+#: the CLI's defaults (agent_client.daemon's, without importing it for --help)
+WARM_UP_ROUNDS: Final[int] = 2
+MAX_WARM_UP_ROUNDS: Final[int] = 50
+
+
+def _rounds(text: str) -> int:
+    """A round-trip count >= 0 (argparse type)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a round-trip count, got {text!r}") from None
+    if not 0 <= value <= MAX_WARM_UP_ROUNDS:
+        raise argparse.ArgumentTypeError(
+            f"warm-up round trips are 0..{MAX_WARM_UP_ROUNDS}, got {value}"
+        )
+    return value
+
+
 def _pool_capacity(text: str) -> int | None:
     """``auto`` (None) or a block count >= 0 (argparse type)."""
     if text.strip().lower() == "auto":
@@ -94,6 +112,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         " auto: two steps' worth, at most 64 MiB; 0: off)",
     )  # fmt: skip
     parser.add_argument(
+        "--warm-up", type=_rounds, default=WARM_UP_ROUNDS, metavar="N",
+        help=f"encrypted round trips on a made-up measurement after registering, results"
+        f" dropped, before declaring the agent ready (default {WARM_UP_ROUNDS}; 0: none)",
+    )  # fmt: skip
+    parser.add_argument(
         "--metrics-out", type=Path, default=None, metavar="FILE",
         help="write the agent's metrics JSON here on exit",
     )  # fmt: skip
@@ -154,6 +177,7 @@ def run(args: argparse.Namespace) -> int:
             key_file=args.key_file,
             register_timeout_s=args.register_timeout,
             pool_capacity=args.pool_capacity,
+            warm_up_rounds=args.warm_up,
             metrics_out=args.metrics_out,
             faults=faults_from_args(args),
         )
@@ -189,6 +213,8 @@ def run(args: argparse.Namespace) -> int:
         try:
             daemon.watch_edges()
             daemon.register()
+            daemon.warm_up()
+            daemon.announce_ready()
             run_agent(daemon, link)
         except RegistrationError as exc:
             log.error("%s", exc)

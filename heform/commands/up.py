@@ -235,7 +235,7 @@ def _fmt(x: float | None, spec: str = ".2f") -> str:
 
 
 class Observer:
-    """A passive client session: sees the edge's token, agents' acks and the world's status."""
+    """A passive client session: sees the edge's and agents' tokens and the world's status."""
 
     def __init__(self, session: Any, fleet: str) -> None:
         from protocol import keys as K
@@ -243,13 +243,15 @@ class Observer:
 
         self.edge_alive = threading.Event()
         self.sim_seen = threading.Event()
-        self.acked: set[int] = set()
+        self.ready: set[int] = set()
         self._lock = threading.Lock()
         self._entities = [
             session.liveliness().declare_subscriber(
                 K.edge_alive_pattern(fleet), self._on_token, history=True
             ),
-            session.declare_subscriber(f"{K.PREFIX}/{fleet}/agent/*/register_ack", self._on_ack),
+            session.liveliness().declare_subscriber(
+                K.agent_alive_pattern(fleet), self._on_agent_token, history=True
+            ),
             session.declare_subscriber(S.status_key(fleet), self._on_status),
         ]
 
@@ -259,7 +261,9 @@ class Observer:
         if sample.kind == zenoh.SampleKind.PUT:
             self.edge_alive.set()
 
-    def _on_ack(self, sample: Any) -> None:
+    def _on_agent_token(self, sample: Any) -> None:
+        import zenoh
+
         from protocol import keys as K
 
         try:
@@ -267,15 +271,18 @@ class Observer:
         except Exception:
             return
         with self._lock:
-            self.acked.add(agent)
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.ready.add(agent)
+            else:
+                self.ready.discard(agent)
 
     def _on_status(self, _sample: Any) -> None:
         self.sim_seen.set()
 
-    def agents_acked(self, n: int) -> bool:
-        """Every agent 0..n-1 has had a RegisterAck."""
+    def agents_ready(self, n: int) -> bool:
+        """Every agent 0..n-1 holds its liveliness token (registered and warmed up)."""
         with self._lock:
-            return all(i in self.acked for i in range(n))
+            return all(i in self.ready for i in range(n))
 
     def close(self) -> None:
         """Undeclare the subscriptions."""
@@ -447,9 +454,9 @@ def run(args: argparse.Namespace) -> int:
                     argv += ["--deadline-ms", str(args.deadline_ms)]
                 sup.start(child(f"agent{i + 1}", argv, group="agents", may_exit=True), wait=False)
             sup.wait_ready(
-                lambda: observer.agents_acked(n),
+                lambda: observer.agents_ready(n),
                 AGENTS_READY_S,
-                f"{n} agents registered with the edge",
+                f"{n} agents registered with the edge and warmed up",
             )
             sim_argv = [
                 *py, "sim", *common, *rerun_flags, "--world", args.world,
