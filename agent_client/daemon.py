@@ -32,7 +32,7 @@ from agent_client.encrypted import EncryptedAgent
 from agent_client.faults import FaultConfig, fault_stats, wrap
 from protocol import keys as K
 from protocol import sim_messages as S
-from protocol.codec import decode, encode
+from protocol.codec import decode, encode, encode_chunks
 from protocol.control import dataflow as df
 from protocol.control.law import AgentLaw, AgentMeasurement, PlainAgentController
 from protocol.crypto.params import ParamSet, get_preset
@@ -55,6 +55,7 @@ from protocol.wire import (
     ProtocolError,
     block_from_ciphertext,
     ciphertext_from_block,
+    step_request_bytes,
     wire_width,
 )
 
@@ -206,9 +207,17 @@ class EdgeClient:
     """An agent's end of the edge bus: register, send steps, receive results and errors."""
 
     def __init__(
-        self, session: zenoh.Session, fleet: str, agent_id: int, faults: FaultConfig | None = None
+        self,
+        session: zenoh.Session,
+        fleet: str,
+        agent_id: int,
+        faults: FaultConfig | None = None,
+        *,
+        largest_step_bytes: int = 0,
     ) -> None:
         import zenoh
+
+        from agent_client.shm import ShmPutter
 
         self.fleet = K.validate_fleet(fleet)
         self.agent_id = agent_id
@@ -230,6 +239,8 @@ class EdgeClient:
         # The faults model a lossy control loop: warm-up steps go around them (raw_step_pub).
         self._raw_step_pub = self._step_pub
         self._step_pub = wrap(self._step_pub, faults)  # --drop-rate / --delay-ms, if asked
+        # Large steps go through a shared-memory buffer of ours (agent_client/shm.py).
+        self.shm = ShmPutter(largest_step_bytes)
         self._reg_pub = session.declare_publisher(K.register_key(fleet, agent_id), **opts)
 
     # -- callbacks (zenoh threads) --------------------------------------------------------------
@@ -326,7 +337,7 @@ class EdgeClient:
 
     def request(
         self,
-        payload: bytes,
+        payload: bytes | Sequence[bytes | memoryview],
         seq: int,
         *,
         until: float,
@@ -340,7 +351,8 @@ class EdgeClient:
         seconds of silence, then after twice as long, and so on: a request lost in a replica
         handover is answered by the new owner instead of costing the whole deadline. The edge
         computes a seq once; DUPLICATE_SEQ for a re-sent seq only says it is under way.
-        ``faults=False`` sends around the injected faults (warm-up steps).
+        ``payload`` may be the pieces of :func:`protocol.codec.encode_chunks`; ``faults=False``
+        sends around the injected faults (warm-up steps).
         """
         pub = self._step_pub if faults else self._raw_step_pub
         with self.box.cond:
@@ -349,7 +361,7 @@ class EdgeClient:
         wait = resend_after
         next_send = None if wait is None else time.monotonic() + wait
         try:
-            pub.put(payload)
+            self._send(pub, payload)
             with self.box.cond:
                 while True:
                     res = self.box.results.pop(seq, None)
@@ -366,7 +378,7 @@ class EdgeClient:
                         resent += 1
                         self.box.resent += 1
                         log.info("seq %d: no reply after %.1f s; sending it again", seq, wait)
-                        pub.put(payload)
+                        self._send(pub, payload)
                         wait *= 2
                         next_send = now + wait
                         continue
@@ -376,6 +388,13 @@ class EdgeClient:
             with self.box.cond:
                 self.box.waiting.discard(seq)
                 self.box.results.pop(seq, None)
+
+    def _send(self, pub: Any, payload: bytes | Sequence[bytes | memoryview]) -> None:
+        """One put: through shared memory from the plain publisher, as bytes through faults."""
+        if pub is self._raw_step_pub:
+            self.shm.put(pub, payload)
+        else:
+            pub.put(payload if isinstance(payload, bytes) else b"".join(payload))
 
     def close(self) -> None:
         """Undeclare everything."""
@@ -558,7 +577,13 @@ class AgentDaemon:
                 ),
             )
         )
-        self.edge = EdgeClient(session, config.fleet, config.agent_id, faults=config.faults)
+        self.edge = EdgeClient(
+            session,
+            config.fleet,
+            config.agent_id,
+            faults=config.faults,
+            largest_step_bytes=step_request_bytes(self.agent.ctx, len(self.law.edges)),
+        )
         self.metrics = AgentMetrics()
         self._seq = time.time_ns() // SEQ_CLOCK_NS_PER_SEQ
         self._last_u = np.zeros(2)
@@ -599,7 +624,7 @@ class AgentDaemon:
                 break
             inputs, _private = self.agent.prepare(m)
             seq = self._next_seq()
-            payload = encode(
+            payload = encode_chunks(
                 StepRequest(
                     agent_id=self.config.agent_id,
                     key_set_id=self.key_set_id,
@@ -690,7 +715,7 @@ class AgentDaemon:
         result: StepResult | None = None
         for _ in range(MAX_STEP_ATTEMPTS):
             seq = self._next_seq()
-            payload = encode(
+            payload = encode_chunks(
                 StepRequest(
                     agent_id=cfg.agent_id,
                     key_set_id=self.key_set_id,

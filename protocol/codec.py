@@ -55,6 +55,7 @@ __all__ = [
     "ProtocolError",
     "decode",
     "encode",
+    "encode_chunks",
     "error_reply",
     "size_limit",
 ]
@@ -186,26 +187,36 @@ def _pack(value: object, packer: msgpack.Packer, out: list[bytes]) -> None:
 
 def encode(msg: Message, *, max_size: int | None = None) -> bytes:
     """The canonical msgpack bytes of a message (OVERSIZE if it exceeds its limit)."""
+    chunks = encode_chunks(msg, max_size=max_size)
+    return chunks[0] if len(chunks) == 1 else b"".join(chunks)  # type: ignore[return-value]
+
+
+def encode_chunks(msg: Message, *, max_size: int | None = None) -> list[bytes | memoryview]:
+    """:func:`encode` as pieces whose concatenation is the message, large bins by reference.
+
+    A sender that writes the pieces where they go (a shared-memory buffer) skips the join: at
+    N = 120 that is a fresh 26 MB copy per step.
+    """
     if not isinstance(msg, WireModel) or type(msg) not in MESSAGE_CLASSES.values():
         raise TypeError(f"not a protocol message: {type(msg).__name__}")
     big: list[int] = []
     plain = _to_wire(msg, big)
+    chunks: list[bytes | memoryview] = []
     if big:
-        chunks: list[bytes] = []
-        _pack(plain, msgpack.Packer(use_bin_type=True, strict_types=True), chunks)
-        data = b"".join(chunks)
+        _pack(plain, msgpack.Packer(use_bin_type=True, strict_types=True), chunks)  # type: ignore[arg-type]
     else:
         # No large bin: msgpack's own packer in one C call is ≈ 3× faster than _pack.
-        data = msgpack.packb(plain, use_bin_type=True, strict_types=True)
+        chunks.append(msgpack.packb(plain, use_bin_type=True, strict_types=True))
+    size = sum(len(c) for c in chunks)
     limit = max_size if max_size is not None else SIZE_LIMITS[msg.type]
-    if len(data) > limit:
+    if size > limit:
         raise ProtocolError(
             ErrorCode.OVERSIZE,
-            f"{msg.type} message of {len(data)} bytes exceeds the limit of {limit}",
+            f"{msg.type} message of {size} bytes exceeds the limit of {limit}",
             seq=getattr(msg, "seq", None),
             agent_id=getattr(msg, "agent_id", None),
         )
-    return data
+    return chunks
 
 
 # -- decoding -------------------------------------------------------------------------------

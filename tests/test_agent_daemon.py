@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -333,6 +334,31 @@ def test_warm_up_steps_go_around_injected_faults(session: zenoh.Session) -> None
     assert out.missed  # the real step is dropped, as asked
     after = fault_stats(daemon.edge._step_pub)
     assert after is not None and after["dropped"] == 1
+
+
+def test_a_large_step_goes_through_shared_memory_and_arrives_whole(
+    session: zenoh.Session,
+) -> None:
+    # N = 120 on the paper's modulus: 26 MB requests, put from the agent's own SHM pool; the
+    # edge function decodes and answers them, so every byte arrived.
+    fleet = "shm-n120"
+    edge = AnsweringEdge(session, fleet)
+    cfg = AgentConfig(agent_id=0, fleet=fleet, preset="paper-N120", seed=3, pool_capacity=0)
+    daemon = AgentDaemon(session, cfg)
+    try:
+        assert daemon.edge.shm.enabled
+        daemon.register(timeout_s=30)
+        times = daemon.warm_up()
+        m = make_world(daemon.scenario).measure()[0]
+        daemon.config = dataclasses.replace(cfg, deadline_ms=5000.0)
+        out = daemon.step(0, m, time.perf_counter())
+    finally:
+        daemon.close()
+        edge.close()
+    assert len(times) == 2 and None not in times
+    assert out.status == "ok" and not out.missed
+    assert daemon.agent.decrypt_errors == 0
+    assert (daemon.edge.shm.shm_puts, daemon.edge.shm.copied_puts) == (3, 0)
 
 
 def test_warm_up_without_an_answer_gives_up_after_one_round(

@@ -181,6 +181,7 @@ class SimAgent:
     deadline_s: float = 0.1
     lock: threading.Lock = field(default_factory=threading.Lock)
     _template: tuple[bytearray, int] | None = None
+    _shm: Any = None
 
     def setup(self, seed: int) -> None:
         """Key, evaluation keys, one encrypted step, registration with the edge."""
@@ -247,6 +248,14 @@ class SimAgent:
         buf[offset : offset + 8] = self.seq.to_bytes(8, "big")
         return self.seq, buf
 
+    def _put(self, data: bytearray) -> None:
+        """Put a request the way ``heform agent`` does: large ones through shared memory."""
+        if self._shm is None:
+            from agent_client.shm import ShmPutter
+
+            self._shm = ShmPutter(len(data))
+        self._shm.put(self._pub, data)
+
     def _make_template(self) -> tuple[bytearray, int]:
         """The canonical encoding once, and where its seq sits.
 
@@ -292,7 +301,7 @@ class SimAgent:
             if self.timing:
                 self.requests += 1
                 self.timed.add(seq)
-        self._pub.put(data)
+        self._put(data)
 
     def _on_result(self, sample: Any) -> None:
         now = time.perf_counter()
