@@ -22,6 +22,7 @@ from protocol.codec import (
     ProtocolError,
     decode,
     encode,
+    encode_chunks,
     error_reply,
     size_limit,
 )
@@ -769,6 +770,15 @@ def test_encoding_is_msgpacks_own_byte_for_byte_with_large_blocks(ps: str) -> No
     assert decode(data, Register) == reg
     big = len(keys.c1.data) >= _BIN_BY_REFERENCE
     assert big == (ps != "paper")  # both paths are exercised
+    # The pieces a shared-memory sender writes are the message, large bins not copied.
+    chunks = encode_chunks(reg)
+    assert b"".join(chunks) == data
+    assert (len(chunks) > 1) == big
+    if big:
+        assert any(c is keys.c1.data for c in chunks)
+    with pytest.raises(ProtocolError) as info:
+        encode_chunks(reg, max_size=len(data) - 1)
+    assert info.value.code is ErrorCode.OVERSIZE
 
 
 @functools.cache
