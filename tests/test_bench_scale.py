@@ -108,3 +108,5 @@ def test_one_short_case_over_real_processes() -> None:
     assert 0 < case["latency_ms_p50"] <= case["latency_ms_p99"] <= case["latency_ms_max"]
     assert case["missed_deadlines"] <= case["ticks"]
     assert case["target"] == "p99 <= 10 ms" and isinstance(case["met"], bool)
+    # 175 kB requests: below the shared-memory threshold, every put is a plain one
+    assert case["shm_puts"] == 0 and case["copied_puts"] >= case["requests"]

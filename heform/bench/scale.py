@@ -249,7 +249,12 @@ class SimAgent:
         return self.seq, buf
 
     def _put(self, data: bytearray) -> None:
-        """Put a request the way ``heform agent`` does: large ones through shared memory."""
+        """Put a request the way ``heform agent`` does: large ones through shared memory.
+
+        The pool is made at the first put, inside the untimed first second. (Making it and
+        the template in ``setup`` instead measured slower in 2 of 3 paired N = 120 runs, for
+        reasons not found: p50 42 against 34–37 ms.)
+        """
         if self._shm is None:
             from agent_client.shm import ShmPutter
 
@@ -437,6 +442,11 @@ def run_case(
         "edge_eval_ms_p99": _percentile(ev, 99),
         "decrypt_errors": sum(a.decrypt_errors for a in agents),
         "errors": sum(a.errors for a in agents),
+        # how the requests left: through the agents' shared memory, or copied by zenoh
+        "shm_puts": sum(a._shm.shm_puts for a in agents if a._shm is not None),
+        "copied_puts": sum(
+            a._shm.copied_puts if a._shm is not None else a.requests for a in agents
+        ),
     }
     key = (n_agents, preset)
     if key in TARGET_P99_MS:
