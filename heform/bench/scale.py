@@ -9,7 +9,11 @@ fresh seq every Ts (10 Hz, random phase per agent, as independent robots would);
 cannot tell (it is stateless) and does the full evaluation every time. The round trip is timed
 from just before the put to the result's arrival in the agent's subscriber callback. A result
 later than Ts, or a tick at which the previous request is still unanswered (the agent would
-have to hold its command), is a missed deadline. The first result of each agent is decrypted
+have to hold its command), is a missed deadline. Periods the load generator itself slept
+through (its one thread busy, e.g. encoding a 26 MB template) are skipped rather than fired
+in a burst, and reported as ``generator_skipped_ticks``. Timing starts after 1 s and once
+every agent has had two results (``warmup_s``), so that no request of the warm-up is still
+in flight when the timed window opens. The first result of each agent is decrypted
 and checked against the exact integers (decrypt_errors).
 
 Cases: 3, 10 and 30 agents at N = 10 (preset ``paper``) and 3 agents at N = 120
@@ -22,6 +26,7 @@ from __future__ import annotations
 import argparse
 import heapq
 import json
+import math
 import random
 import sys
 import threading
@@ -50,6 +55,11 @@ DEFAULT_DURATION_S: Final[float] = 10.0
 DEFAULT_RATE_HZ: Final[float] = 10.0
 # Requests before this are not timed (zenoh routes, caches and allocators warm up).
 WARMUP_S: Final[float] = 1.0
+# ... and until every agent has had this many results (the first N = 120 round trips of a
+# fresh edge can outlast the second: timing then began with requests of the warm-up in flight)
+WARMUP_RESULTS: Final[int] = 2
+# the warm-up gives up waiting for them after this long and times what there is
+WARMUP_MAX_S: Final[float] = 10.0
 # After the last tick, results still in flight get this long to arrive.
 TAIL_S: Final[float] = 2.0
 READY_S: Final[float] = 60.0
@@ -174,6 +184,7 @@ class SimAgent:
     ticks: int = 0
     requests: int = 0
     results: int = 0
+    answered: int = 0  # every result, timed or not
     errors: int = 0
     decrypt_checked: bool = False
     decrypt_errors: int = 0
@@ -323,6 +334,7 @@ class SimAgent:
             sent = self.sent.pop(res.seq, None)
             if sent is None:
                 return
+            self.answered += 1
             if self.outstanding == res.seq:
                 self.outstanding = None
             rtt_ms = 1000.0 * (now - sent)
@@ -392,6 +404,7 @@ def run_case(
         timed_from = start + WARMUP_S
         end = timed_from + args.duration
         timing = False
+        skipped = 0
         while heap:
             when, i = heapq.heappop(heap)
             if when >= end:
@@ -399,13 +412,26 @@ def run_case(
             delay = when - time.perf_counter()
             if delay > 0:
                 time.sleep(delay)  # the load generator's clock: a tick is due at ``when``
+            if not timing and when >= timed_from and when < start + WARMUP_MAX_S:
+                with_results = all(a.answered >= WARMUP_RESULTS for a in agents)
+                if not with_results:  # warm-up still in flight: time from a period later
+                    timed_from = when + period
+                    end = timed_from + args.duration
             if not timing and when >= timed_from:
                 timing = True
                 for a in agents:
                     with a.lock:
                         a.timing = True
             agents[i].tick()
-            heapq.heappush(heap, (when + period, i))
+            # A robot whose clock stalled does not fire the periods it slept through in a
+            # burst: skip them (counted; the load generator's own stall, not the edge's).
+            nxt = when + period
+            behind = time.perf_counter() - nxt
+            if behind > 0:
+                k = math.ceil(behind / period)
+                nxt += k * period
+                skipped += k if timing else 0
+            heapq.heappush(heap, (nxt, i))
         # Let in-flight results arrive (bounded): each agent's last request.
         tail_end = time.perf_counter() + TAIL_S
         while time.perf_counter() < tail_end and any(a.outstanding is not None for a in agents):
@@ -435,6 +461,8 @@ def run_case(
         "requests": sum(a.requests for a in agents),
         "results": sum(a.results for a in agents),
         "missed_deadlines": sum(a.missed for a in agents),
+        "generator_skipped_ticks": skipped,
+        "warmup_s": round(timed_from - start, 2),
         "latency_ms_p50": _percentile(lat, 50),
         "latency_ms_p99": _percentile(lat, 99),
         "latency_ms_max": max(lat) if lat else None,
