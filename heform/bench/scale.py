@@ -262,9 +262,7 @@ class SimAgent:
     def _put(self, data: bytearray) -> None:
         """Put a request the way ``heform agent`` does: large ones through shared memory.
 
-        The pool is made at the first put, inside the untimed first second. (Making it and
-        the template in ``setup`` instead measured slower in 2 of 3 paired N = 120 runs, for
-        reasons not found: p50 42 against 34–37 ms.)
+        The pool is made at the first put, inside the untimed warm-up.
         """
         if self._shm is None:
             from agent_client.shm import ShmPutter
