@@ -624,15 +624,7 @@ class AgentDaemon:
                 break
             inputs, _private = self.agent.prepare(m)
             seq = self._next_seq()
-            payload = encode_chunks(
-                StepRequest(
-                    agent_id=self.config.agent_id,
-                    key_set_id=self.key_set_id,
-                    seq=seq,
-                    mode=self.config.mode,
-                    edges=inputs_to_wire(inputs),
-                )
-            )
+            payload = self._step_payload(seq, inputs_to_wire(inputs))
             sent = time.perf_counter()
             until = time.monotonic() + WARM_UP_TIMEOUT_S
             reply = self.edge.request(payload, seq, until=until, stop=self.stop, faults=False)
@@ -655,6 +647,18 @@ class AgentDaemon:
             shown = ", ".join("-" if t is None else f"{t:.1f}" for t in times)
             log.info("warm-up round trips: %s ms", shown)
         return times
+
+    def _step_payload(self, seq: int, edges: tuple[EdgeInput, ...]) -> list[bytes | memoryview]:
+        """The encoded StepRequest of this agent's key set, in pieces (see EdgeClient.request)."""
+        return encode_chunks(
+            StepRequest(
+                agent_id=self.config.agent_id,
+                key_set_id=self.key_set_id,
+                seq=seq,
+                mode=self.config.mode,
+                edges=edges,
+            )
+        )
 
     def announce_ready(self) -> None:
         """Declare this agent's liveliness token: registered, warmed up, ready to step."""
@@ -715,15 +719,7 @@ class AgentDaemon:
         result: StepResult | None = None
         for _ in range(MAX_STEP_ATTEMPTS):
             seq = self._next_seq()
-            payload = encode_chunks(
-                StepRequest(
-                    agent_id=cfg.agent_id,
-                    key_set_id=self.key_set_id,
-                    seq=seq,
-                    mode=cfg.mode,
-                    edges=wire_inputs,
-                )
-            )
+            payload = self._step_payload(seq, wire_inputs)
             sent = time.perf_counter()
             resend = RESEND_AFTER_S if cfg.deadline_s >= 2 * RESEND_AFTER_S else None
             reply = self.edge.request(

@@ -87,7 +87,7 @@ class ShmPutter:
                 small += p
                 continue
             if small:
-                buf[at : at + len(small)] = bytes(small)
+                buf[at : at + len(small)] = small
                 at += len(small)
                 small.clear()
             # ZShmMut takes bytes or bytearray; a memoryview piece is copied once here.
@@ -95,7 +95,7 @@ class ShmPutter:
             buf[at : at + len(piece)] = piece
             at += len(piece)
         if small:
-            buf[at : at + len(small)] = bytes(small)
+            buf[at : at + len(small)] = small
             at += len(small)
         publisher.put(buf)
         with self._lock:

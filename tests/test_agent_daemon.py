@@ -270,12 +270,13 @@ def test_warm_up_round_trips_change_nothing_and_precede_the_token(
     # dropped, so the first real step decrypts the same integers: the same command exactly.
     fleet = "warm"
     edge = AnsweringEdge(session, fleet)
-    outs, daemons = [], []
+    outs, daemons, still_open = [], [], []
     try:
         for rounds in (2, 0):
             cfg = AgentConfig(agent_id=0, fleet=fleet, seed=5, warm_up_rounds=rounds)
             daemon = AgentDaemon(session, cfg)
             daemons.append(daemon)
+            still_open.append(daemon)
             daemon.register(timeout_s=10)
             before = edge.steps
             times = daemon.warm_up()
@@ -289,10 +290,11 @@ def test_warm_up_round_trips_change_nothing_and_precede_the_token(
             assert _agent_tokens(session, fleet) == [K.agent_alive_key(fleet, 0)]
             m = make_world(daemon.scenario).measure()[0]
             outs.append(daemon.step(0, m, time.perf_counter()))
+            still_open.remove(daemon)
             daemon.close()
             wait_for(lambda: _agent_tokens(session, fleet) == [], 10, "token gone")
     finally:
-        for d in daemons:
+        for d in still_open:
             d.close()
         edge.close()
     assert [o.status for o in outs] == ["ok", "ok"]

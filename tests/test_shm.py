@@ -8,6 +8,8 @@ import subprocess
 import sys
 import threading
 from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any
 
 import pytest
 
@@ -59,12 +61,23 @@ class Inbox:
             return list(self.got)
 
 
-def test_pieces_arrive_as_their_concatenation(sessions: tuple[zenoh.Session, ...]) -> None:
+@contextmanager
+def link(sessions: tuple[zenoh.Session, ...]) -> Iterator[tuple[Any, Inbox]]:
+    """A publisher on KEY from the first session, matched by an Inbox on the second."""
     tx, rx = sessions
     inbox = Inbox()
     sub = rx.declare_subscriber(KEY, inbox.on_sample)
     pub = tx.declare_publisher(KEY, congestion_control=zenoh.CongestionControl.BLOCK)
     try:
+        wait_for(lambda: pub.matching_status.matching, 10, "subscriber")
+        yield pub, inbox
+    finally:
+        sub.undeclare()
+        pub.undeclare()
+
+
+def test_pieces_arrive_as_their_concatenation(sessions: tuple[zenoh.Session, ...]) -> None:
+    with link(sessions) as (pub, inbox):
         big = os.urandom(3 * SHM_MIN_BYTES + 17)  # odd lengths: no padding may slip in
         messages = [
             [
@@ -79,12 +92,8 @@ def test_pieces_arrive_as_their_concatenation(sessions: tuple[zenoh.Session, ...
         ]
         putter = ShmPutter(largest_bytes=len(big) + 100)
         assert putter.enabled
-        wait_for(lambda: pub.matching_status.matching, 10, "subscriber")
         how = [putter.put(pub, m) for m in messages]
         got = inbox.wait(len(messages))
-    finally:
-        sub.undeclare()
-        pub.undeclare()
     assert how == ["shm", "shm", "bytes"]
     assert got == [b"".join(bytes(p) for p in m) for m in messages]
     assert (putter.shm_puts, putter.copied_puts) == (2, 1)
@@ -92,19 +101,11 @@ def test_pieces_arrive_as_their_concatenation(sessions: tuple[zenoh.Session, ...
 
 def test_a_full_pool_falls_back_to_a_plain_put(sessions: tuple[zenoh.Session, ...]) -> None:
     # A pool for one message and a message that does not fit it: nothing is lost or cut.
-    tx, rx = sessions
-    inbox = Inbox()
-    sub = rx.declare_subscriber(KEY, inbox.on_sample)
-    pub = tx.declare_publisher(KEY, congestion_control=zenoh.CongestionControl.BLOCK)
-    try:
+    with link(sessions) as (pub, inbox):
         putter = ShmPutter(largest_bytes=2 * SHM_MIN_BYTES, buffers=1)
         data = os.urandom(3 * SHM_MIN_BYTES)
-        wait_for(lambda: pub.matching_status.matching, 10, "subscriber")
         how = putter.put(pub, [data])
         got = inbox.wait(1)
-    finally:
-        sub.undeclare()
-        pub.undeclare()
     assert how == "bytes"
     assert got == [data]
 
