@@ -217,7 +217,7 @@ class EdgeClient:
     ) -> None:
         import zenoh
 
-        from agent_client.shm import ShmPutter
+        from agent_client.shm import ShmPublisher, ShmPutter
 
         self.fleet = K.validate_fleet(fleet)
         self.agent_id = agent_id
@@ -232,16 +232,17 @@ class EdgeClient:
             "congestion_control": zenoh.CongestionControl.BLOCK,
             "reliability": zenoh.Reliability.RELIABLE,
         }
+        # Large messages go through a shared-memory buffer of ours (agent_client/shm.py).
+        self.shm = ShmPutter(largest_step_bytes)
         # express: send at once instead of waiting to fill a batch (halves the round trip here).
-        self._step_pub = session.declare_publisher(
-            K.step_key(fleet, agent_id), express=True, **opts
+        self._raw_step_pub = ShmPublisher(
+            session.declare_publisher(K.step_key(fleet, agent_id), express=True, **opts), self.shm
         )
         # The faults model a lossy control loop: warm-up steps go around them (raw_step_pub).
-        self._raw_step_pub = self._step_pub
-        self._step_pub = wrap(self._step_pub, faults)  # --drop-rate / --delay-ms, if asked
-        # Large steps go through a shared-memory buffer of ours (agent_client/shm.py).
-        self.shm = ShmPutter(largest_step_bytes)
-        self._reg_pub = session.declare_publisher(K.register_key(fleet, agent_id), **opts)
+        self._step_pub = wrap(self._raw_step_pub, faults)  # --drop-rate / --delay-ms, if asked
+        self._reg_pub = ShmPublisher(
+            session.declare_publisher(K.register_key(fleet, agent_id), **opts), self.shm
+        )
 
     # -- callbacks (zenoh threads) --------------------------------------------------------------
     def _on_result(self, sample: zenoh.Sample) -> None:
@@ -390,9 +391,13 @@ class EdgeClient:
                 self.box.results.pop(seq, None)
 
     def _send(self, pub: Any, payload: bytes | Sequence[bytes | memoryview]) -> None:
-        """One put: through shared memory from the plain publisher, as bytes through faults."""
+        """One put: pieces straight to the plain publisher, one ``bytes`` to the fault injector.
+
+        A delayed put is sent after the next step has been encoded, so it must own its bytes
+        rather than refer to the encoder's arrays.
+        """
         if pub is self._raw_step_pub:
-            self.shm.put(pub, payload)
+            pub.put(payload)
         else:
             pub.put(payload if isinstance(payload, bytes) else b"".join(payload))
 

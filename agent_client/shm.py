@@ -13,6 +13,9 @@ receives anyway); the secret key and the plaintexts never leave the agent's heap
 
 Everything falls back to a plain put: no shared memory on the host, a pool that is full
 (a slow receiver still holds earlier buffers), or a message below :data:`SHM_MIN_BYTES`.
+Every large message of the agent takes this path (steps, delayed steps of the fault injector,
+the Register with its 17.6 MB of evaluation keys), so zenoh's own transport pool keeps its
+stock 16 MiB: an agent at N = 120 holds one 79 MB pool in /dev/shm, not two.
 
     >>> putter = ShmPutter(largest_bytes=1000)  # small messages: no pool at all
     >>> putter.enabled
@@ -28,7 +31,7 @@ from typing import Any, Final
 
 log = logging.getLogger("heform.agent")
 
-__all__ = ["SHM_BUFFERS", "SHM_MIN_BYTES", "ShmPutter"]
+__all__ = ["SHM_BUFFERS", "SHM_MIN_BYTES", "ShmPublisher", "ShmPutter"]
 
 _MiB: Final[int] = 1024 * 1024
 #: below this a message is put as bytes: zenoh's own copy is cheap, and a pool costs memory
@@ -105,7 +108,24 @@ class ShmPutter:
     def _alloc(self, size: int) -> Any:
         """A buffer of ``size`` bytes from the pool, or None when it has no room now."""
         try:
-            return self._provider.alloc(size, policy=self._policy)
+            with self._lock:  # the fault injector's timer thread puts too
+                return self._provider.alloc(size, policy=self._policy)
         except Exception as exc:
             log.debug("shared-memory pool full for %d bytes (%s): plain put", size, exc)
             return None
+
+
+class ShmPublisher:
+    """A zenoh publisher whose puts go through a :class:`ShmPutter` (same put/undeclare)."""
+
+    def __init__(self, publisher: Any, putter: ShmPutter) -> None:
+        self.publisher = publisher
+        self.putter = putter
+
+    def put(self, payload: bytes | Sequence[bytes | bytearray | memoryview]) -> str:
+        """Put ``payload`` (or the concatenation of its pieces); returns "shm" or "bytes"."""
+        return self.putter.put(self.publisher, payload)
+
+    def undeclare(self) -> None:
+        """Undeclare the publisher."""
+        self.publisher.undeclare()

@@ -10,12 +10,12 @@ defaults < the file < the flags. Built-in defaults:
 * a client connects to ``tcp/127.0.0.1:7447`` and a router listens there unless the file or a
   flag gives endpoints.
 
-A process that publishes large messages asks for a larger shared-memory pool with
-:func:`shm_pool_defaults` (the agent does, sized from its step request): zenoh moves a message
-between processes of one host through the *sender's* pool, 16 MiB by default, and copies one
-that does not fit through the socket instead — 3× slower on loopback for a 26 MB step request
-at N = 120 on the paper's modulus. Only the sender needs the pool, and a pool costs its first
-message ≈ 0.4 ms per MiB to set up, so small fleets keep zenoh's default.
+Every session keeps zenoh's stock shared-memory pool (16 MiB). zenoh moves a message between
+processes of one host through the *sender's* pool and copies one that does not fit through the
+socket instead (3× slower on loopback for a 26 MB step request), so an agent puts its large
+messages from a pool of its own (``agent_client/shm.py``) rather than enlarging zenoh's: one
+pool per agent in /dev/shm, not two. ``open_session(defaults=…)`` sets other keys a file
+leaves unset (the edge's receive limit, ``edge_server/limits.py``).
 
     >>> cfg = build_config(ZenohOptions(connect=("tcp/127.0.0.1:9000",)))
     >>> [cfg.get_json(k) for k in ("mode", "connect/endpoints", "scouting/multicast/enabled")]
@@ -42,11 +42,6 @@ log = logging.getLogger("heform.zenoh")
 Mode = Literal["client", "peer", "router"]
 
 DEFAULT_ENDPOINT: Final[str] = "tcp/127.0.0.1:7447"
-SHM_POOL_KEY: Final[str] = "transport/shared_memory/transport_optimization/pool_size"
-#: zenoh's own shared-memory pool per session
-STOCK_SHM_POOL_BYTES: Final[int] = 16 * 1024 * 1024
-#: pool size in messages: one being written, one in flight, one of slack
-SHM_POOL_MESSAGES: Final[int] = 3
 # Keys the helper turns off when the file leaves them unset (null in zenoh's Config).
 SCOUTING_KEYS: Final[tuple[str, ...]] = ("scouting/multicast/enabled", "scouting/gossip/enabled")
 # A client started a moment before its router retries this often (seconds).
@@ -156,21 +151,6 @@ def build_config(
         if _is_unset(config, key):
             _insert(config, key, value)
     return config
-
-
-def shm_pool_defaults(largest_message_bytes: int) -> dict[str, Any]:
-    """``open_session`` defaults for a process that publishes messages up to this size.
-
-    >>> shm_pool_defaults(175_000)
-    {}
-    >>> shm_pool_defaults(26_361_746)[SHM_POOL_KEY] // 2**20
-    76
-    """
-    need = SHM_POOL_MESSAGES * max(0, largest_message_bytes)
-    if need <= STOCK_SHM_POOL_BYTES:
-        return {}
-    mib = 1 << 20
-    return {SHM_POOL_KEY: -(-need // mib) * mib}
 
 
 def describe(config: zenoh.Config) -> str:

@@ -360,7 +360,8 @@ def test_a_large_step_goes_through_shared_memory_and_arrives_whole(
     assert len(times) == 2 and None not in times
     assert out.status == "ok" and not out.missed
     assert daemon.agent.decrypt_errors == 0
-    assert (daemon.edge.shm.shm_puts, daemon.edge.shm.copied_puts) == (3, 0)
+    # the Register (17.6 MB of evaluation keys), two warm-up steps and the step
+    assert (daemon.edge.shm.shm_puts, daemon.edge.shm.copied_puts) == (4, 0)
 
 
 def test_warm_up_without_an_answer_gives_up_after_one_round(

@@ -15,7 +15,7 @@ import pytest
 
 zenoh = pytest.importorskip("zenoh")
 
-from agent_client.shm import SHM_MIN_BYTES, ShmPutter  # noqa: E402
+from agent_client.shm import SHM_MIN_BYTES, ShmPublisher, ShmPutter  # noqa: E402
 from heform.supervisor import free_port, port_accepting, wait_for  # noqa: E402
 from heform.zenoh_config import ZenohOptions, open_session  # noqa: E402
 
@@ -113,3 +113,23 @@ def test_a_full_pool_falls_back_to_a_plain_put(sessions: tuple[zenoh.Session, ..
 def test_small_fleets_make_no_pool() -> None:
     assert not ShmPutter(largest_bytes=SHM_MIN_BYTES - 1).enabled
     assert ShmPutter(largest_bytes=SHM_MIN_BYTES).enabled
+
+
+def test_delayed_puts_leave_through_the_pool_from_the_timer_thread(
+    sessions: tuple[zenoh.Session, ...],
+) -> None:
+    # heform agent --delay-ms: the fault injector's thread puts through the same pool, and
+    # every delayed message arrives whole, in order.
+    from agent_client.faults import FaultConfig, FaultyPublisher
+
+    with link(sessions) as (pub, inbox):
+        putter = ShmPutter(largest_bytes=2 * SHM_MIN_BYTES)
+        faulty = FaultyPublisher(ShmPublisher(pub, putter), FaultConfig(delay_ms=20.0, seed=1))
+        messages = [os.urandom(SHM_MIN_BYTES + i) for i in range(3)]
+        for m in messages:
+            faulty.put(m)
+        got = inbox.wait(len(messages))
+        stats = faulty.stats()
+    assert got == messages
+    assert stats["delayed"] == 3 and stats["dropped"] == 0
+    assert (putter.shm_puts, putter.copied_puts) == (3, 0)

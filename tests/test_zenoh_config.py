@@ -6,6 +6,7 @@ import argparse
 import json
 import threading
 from pathlib import Path
+from typing import Final
 
 import pytest
 
@@ -14,14 +15,11 @@ zenoh = pytest.importorskip("zenoh")
 from heform.supervisor import free_port  # noqa: E402
 from heform.zenoh_config import (  # noqa: E402
     DEFAULT_ENDPOINT,
-    SHM_POOL_KEY,
-    STOCK_SHM_POOL_BYTES,
     ZenohConfigError,
     ZenohOptions,
     add_zenoh_arguments,
     build_config,
     open_session,
-    shm_pool_defaults,
 )
 
 
@@ -60,18 +58,18 @@ def test_flags_override_the_file_and_the_file_overrides_defaults(tmp_path: Path)
     assert get(cfg, "connect/endpoints") == ["tcp/127.0.0.1:9"]
 
 
-def test_shared_memory_pool_is_sized_by_what_the_sender_publishes(tmp_path: Path) -> None:
-    # A paper-N120 step request is 26 MB: zenoh's stock 16 MiB pool would send it by socket.
-    from protocol.wire import context_for, step_request_bytes
+#: zenoh's transport shared-memory pool, and its stock size (agents keep it: agent_client/shm.py)
+SHM_POOL_KEY: Final = "transport/shared_memory/transport_optimization/pool_size"
+STOCK_SHM_POOL_BYTES: Final = 16 * 1024 * 1024
 
+
+def test_defaults_fill_only_what_the_file_leaves_unset(tmp_path: Path) -> None:
+    # Every process keeps zenoh's stock pool; a process's own defaults (the edge's receive
+    # limit) apply where the file is silent and never override the file.
     stock = get(zenoh.Config(), SHM_POOL_KEY)
     assert stock == STOCK_SHM_POOL_BYTES
-    assert get(build_config(ZenohOptions()), SHM_POOL_KEY) == stock  # small fleets: no cost
-    assert shm_pool_defaults(step_request_bytes(context_for("paper"), 2)) == {}
-    big = step_request_bytes(context_for("paper-N120"), 2)
-    assert 26_000_000 < big < 27_000_000
-    defaults = shm_pool_defaults(big)
-    assert defaults[SHM_POOL_KEY] >= 3 * big and defaults[SHM_POOL_KEY] % (1 << 20) == 0
+    assert get(build_config(ZenohOptions()), SHM_POOL_KEY) == stock
+    defaults = {SHM_POOL_KEY: 80 * 1024 * 1024}
     assert (
         get(build_config(ZenohOptions(), defaults=defaults), SHM_POOL_KEY) == defaults[SHM_POOL_KEY]
     )

@@ -378,18 +378,16 @@ def run_case(
     endpoint: str, fleet: str, n_agents: int, preset: str, args: argparse.Namespace
 ) -> dict[str, Any]:
     """Open K sessions, register K agents, drive them at the rate, collect the figures."""
-    from heform.zenoh_config import ZenohOptions, open_session, shm_pool_defaults
-    from protocol.wire import context_for, step_request_bytes
+    from heform.zenoh_config import ZenohOptions, open_session
 
     period = 1.0 / args.rate
-    # Each simulated agent publishes full step requests: size its shared-memory pool for them.
-    shm = shm_pool_defaults(step_request_bytes(context_for(preset), 2))
     agents: list[SimAgent] = []
     sessions = []
     t_setup = time.perf_counter()
     try:
         for i in range(n_agents):
-            s = open_session(ZenohOptions(connect=(endpoint,)), "client", defaults=shm)
+            # Stock zenoh pool, as heform agent: the requests go through SimAgent's own (_put).
+            s = open_session(ZenohOptions(connect=(endpoint,)), "client")
             sessions.append(s)
             a = SimAgent(i, s, fleet, preset, deadline_s=period)
             a.setup(args.seed)

@@ -139,18 +139,11 @@ def run(args: argparse.Namespace) -> int:
         open_recording,
     )
     from heform.supervisor import install_stop_handlers, setup_logging
-    from heform.zenoh_config import (
-        ZenohConfigError,
-        ZenohOptions,
-        open_session,
-        shm_pool_defaults,
-    )
+    from heform.zenoh_config import ZenohConfigError, ZenohOptions, open_session
     from protocol.control.graphs import GraphError
     from protocol.control.scenario import ScenarioError
     from protocol.crypto.errors import CryptoError
-    from protocol.crypto.lwe import Context
     from protocol.crypto.params import get_preset
-    from protocol.wire import step_request_bytes
 
     setup_logging(args.log_level, f"agent[{args.id}]")
     # protocol.crypto.ring reduces mod 2^64 by letting uint64 scalars wrap, on purpose; numpy
@@ -181,19 +174,15 @@ def run(args: argparse.Namespace) -> int:
             metrics_out=args.metrics_out,
             faults=faults_from_args(args),
         )
-        scenario = config.scenario()  # refuse a bad graph / mismatch / id before opening anything
+        config.scenario()  # refuse a bad graph / mismatch / id before opening anything
         mode = mode_from_args(args)
-        # A step request at large N does not fit zenoh's stock shared-memory pool.
-        n_edges = len(scenario.agent_law(args.id).edges)
-        ctx = Context(get_preset(args.preset))  # an unknown preset is a CryptoError here
-        zenoh_defaults = shm_pool_defaults(step_request_bytes(ctx, n_edges))
+        get_preset(args.preset)  # an unknown preset is a CryptoError here, before any session
     except (GraphError, ScenarioError, RerunModeError, CryptoError, ValueError) as exc:
         print(f"heform agent: error: {exc}", file=sys.stderr)
         return EXIT_CONFIG
     try:
-        session = open_session(
-            ZenohOptions.from_args(args), "client", stop=stop, defaults=zenoh_defaults
-        )
+        # zenoh's stock 16 MiB transport pool: large messages use the agent's own (shm.py).
+        session = open_session(ZenohOptions.from_args(args), "client", stop=stop)
     except ZenohConfigError as exc:
         print(f"heform agent: error: {exc}", file=sys.stderr)
         return 1
