@@ -494,7 +494,7 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"heform bench scale: error: {exc}", file=sys.stderr)
         return 2
-    from heform.bench._host import host_info
+    from heform.bench._host import host_info, speed_gauge_ms
 
     host = host_info()  # before the cases: the gauge should see an idle host
     port = free_port()
@@ -535,9 +535,11 @@ def run(args: argparse.Namespace) -> int:
                 f" p99 {_fmt(res['latency_ms_p99'])} ms, missed {res['missed_deadlines']}"
                 f" of {res['ticks']} deadlines"
             )
-            results.append(res)
             sup.stop_child(edge)
             sup.children.remove(edge)
+            # This host's speed swings by 2× within an hour: each case says how fast it was.
+            res["speed_gauge_ms"] = speed_gauge_ms()
+            results.append(res)
     except SupervisorError as exc:
         print(f"heform bench scale: error: {exc}", file=sys.stderr)
         sup.stop_all()
@@ -563,14 +565,15 @@ def run(args: argparse.Namespace) -> int:
     else:
         print(
             f"{'agents':>6} {'preset':>11} {'pool':>8} {'p50 ms':>8} {'p99 ms':>8}"
-            f" {'eval p50':>9} {'missed':>7} {'target':>22} met"
+            f" {'eval p50':>9} {'missed':>7} {'gauge':>6} {'target':>22} met"
         )
         for r in results:
             print(
                 f"{r['agents']:>6} {r['preset']:>11} {r.get('edge_pool', '-'):>8}"
                 f" {_fmt(r.get('latency_ms_p50')):>8}"
                 f" {_fmt(r.get('latency_ms_p99')):>8} {_fmt(r.get('edge_eval_ms_p50')):>9}"
-                f" {r.get('missed_deadlines', '-'):>7} {r.get('target', '-'):>22}"
+                f" {r.get('missed_deadlines', '-'):>7} {_fmt(r.get('speed_gauge_ms')):>6}"
+                f" {r.get('target', '-'):>22}"
                 f" {r.get('met', '-')}{' (live)' if r.get('case') == 'live' else ''}"
             )
         print(
