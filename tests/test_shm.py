@@ -8,7 +8,7 @@ import subprocess
 import sys
 import threading
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from typing import Any
 
 import pytest
@@ -73,7 +73,8 @@ def link(sessions: tuple[zenoh.Session, ...]) -> Iterator[tuple[Any, Inbox]]:
         yield pub, inbox
     finally:
         sub.undeclare()
-        pub.undeclare()
+        with suppress(zenoh.ZError):  # a test may have undeclared it already
+            pub.undeclare()
 
 
 def test_pieces_arrive_as_their_concatenation(sessions: tuple[zenoh.Session, ...]) -> None:
@@ -130,6 +131,7 @@ def test_delayed_puts_leave_through_the_pool_from_the_timer_thread(
             faulty.put(m)
         got = inbox.wait(len(messages))
         stats = faulty.stats()
+        faulty.undeclare()  # stops the timer thread (and undeclares the publisher)
     assert got == messages
     assert stats["delayed"] == 3 and stats["dropped"] == 0
     assert (putter.shm_puts, putter.copied_puts) == (3, 0)
