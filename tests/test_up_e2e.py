@@ -15,10 +15,13 @@ import pytest
 
 pytest.importorskip("zenoh")
 
-from heform.supervisor import free_port, port_accepting
+from heform.supervisor import DEFAULT_GRACE_S, free_port, port_accepting
 
 PY = [sys.executable, "-m", "heform"]
 PID_RE = re.compile(r"started (\S+) \(pid (\d+)\)")
+# After Ctrl-C: four groups (agents, world, edge, router), each stopped within its grace
+# period before it is killed, and slack for a loaded host.
+STOP_WAIT_S = 4 * DEFAULT_GRACE_S + 20.0
 
 
 def up(*args: str, timeout: float) -> tuple[subprocess.CompletedProcess[str], int]:
@@ -137,7 +140,11 @@ def test_ctrl_c_stops_every_process(tmp_path: Path) -> None:
     try:
         assert running.wait(120), "".join(lines)
         proc.send_signal(signal.SIGINT)
-        rc = proc.wait(60)
+        try:
+            rc = proc.wait(STOP_WAIT_S)
+        except subprocess.TimeoutExpired:
+            # The supervisor's progress lines name the child that held the stop up.
+            pytest.fail(f"still running {STOP_WAIT_S:g} s after SIGINT:\n{''.join(lines)}")
     finally:
         if proc.poll() is None:
             proc.kill()
