@@ -273,7 +273,11 @@ def test_warm_up_round_trips_change_nothing_and_precede_the_token(
     outs, daemons, still_open = [], [], []
     try:
         for rounds in (2, 0):
-            cfg = AgentConfig(agent_id=0, fleet=fleet, seed=5, warm_up_rounds=rounds)
+            # A generous deadline: a cold first step on a loaded host can take > 90 ms (the
+            # very cost the warm-up removes), and this test compares commands, not timing.
+            cfg = AgentConfig(
+                agent_id=0, fleet=fleet, seed=5, warm_up_rounds=rounds, deadline_ms=5000.0
+            )
             daemon = AgentDaemon(session, cfg)
             daemons.append(daemon)
             still_open.append(daemon)
@@ -298,6 +302,7 @@ def test_warm_up_round_trips_change_nothing_and_precede_the_token(
             d.close()
         edge.close()
     assert [o.status for o in outs] == ["ok", "ok"]
+    assert [o.missed for o in outs] == [False, False]
     assert outs[0].u.tolist() == outs[1].u.tolist()
     assert daemons[0].summary()["warm_up_ms"] == [
         round(t, 3) for t in daemons[0].metrics.warm_up_ms
