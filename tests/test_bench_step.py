@@ -10,7 +10,9 @@ from heform.cli import main
 
 
 def test_quick_json_rows(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["bench", "step", "--quick", "--json", "--samples", "3"]) == 0
+    # One sample per row: the median of the step totals is then that step's agent + edge
+    # time exactly (with more samples, medians of noisy timings need not add up).
+    assert main(["bench", "step", "--quick", "--json", "--samples", "1"]) == 0
     rows = json.loads(capsys.readouterr().out)
     assert {(r["preset"], r["variant"]) for r in rows} == {
         ("paper", "pooled"),
@@ -21,7 +23,7 @@ def test_quick_json_rows(capsys: pytest.CaptureFixture[str]) -> None:
     for r in rows:
         assert r["decrypt_errors"] == 0
         assert r["total_ms_median"] == pytest.approx(
-            r["agent_ms_median"] + r["edge_ms_median"], rel=0.5
+            r["agent_ms_median"] + r["edge_ms_median"], rel=1e-9
         )
         assert r["total_ms_median"] > 0
     paper = [r for r in rows if r["preset"] == "paper"]
