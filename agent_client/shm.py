@@ -85,21 +85,23 @@ class ShmPutter:
             return "bytes"
         at = 0
         small = bytearray()
+
+        def write(piece: bytes | bytearray) -> None:
+            nonlocal at
+            buf[at : at + len(piece)] = piece
+            at += len(piece)
+
         for p in parts:
             if len(p) < _GATHER_BELOW:
                 small += p
                 continue
             if small:
-                buf[at : at + len(small)] = small
-                at += len(small)
+                write(small)
                 small.clear()
             # ZShmMut takes bytes or bytearray; a memoryview piece is copied once here.
-            piece = p if isinstance(p, bytes | bytearray) else bytes(p)
-            buf[at : at + len(piece)] = piece
-            at += len(piece)
+            write(p if isinstance(p, bytes | bytearray) else bytes(p))
         if small:
-            buf[at : at + len(small)] = small
-            at += len(small)
+            write(small)
         publisher.put(buf)
         with self._lock:
             self.shm_puts += 1
