@@ -486,6 +486,9 @@ def test_agent_process_exits_cleanly_on_sigterm_and_writes_metrics(
         proc = subprocess.Popen(argv, stdout=fh, stderr=fh)
     try:
         assert acks.wait(READY_S), log.read_text()
+        # The ack reaching this test's subscriber does not mean it reached the agent yet: a
+        # SIGTERM before that is "interrupted while registering" (exit 3), another test.
+        wait_for(lambda: "registered key set" in log.read_text(), READY_S, "agent registered")
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(15) == 0, log.read_text()
     finally:
