@@ -28,10 +28,12 @@ from typing import TYPE_CHECKING, Any, Final, Literal
 import numpy as np
 import numpy.typing as npt
 
-from agent_client.encrypted import EncryptedAgent
+from agent_client.encrypted import EncryptedAgent, ResultRejected
 from agent_client.faults import FaultConfig, fault_stats, wrap
+from agent_client.trust import TrustFileError
 from protocol import keys as K
 from protocol import sim_messages as S
+from protocol.auth import ReplyType, TrustedEdges
 from protocol.codec import decode, encode, encode_chunks
 from protocol.control import dataflow as df
 from protocol.control.law import AgentLaw, AgentMeasurement, PlainAgentController
@@ -92,6 +94,8 @@ WARM_UP_ROUNDS: Final[int] = 2
 WARM_UP_TIMEOUT_S: Final[float] = 5.0
 #: per-step μ̂ kept for the metrics JSON (an hour at 10 Hz; longer runs keep the first hour)
 TRACE_MAX_STEPS: Final[int] = 36_000
+#: log the first unauthenticated reply, then one in this many (a forger must not flood the log)
+UNAUTHENTICATED_LOG_EVERY: Final[int] = 100
 # Microseconds since the epoch start the sequence: a restarted agent (same key file, same key
 # set) continues above every seq the edge has seen, with no state kept on disk.
 SEQ_CLOCK_NS_PER_SEQ: Final[int] = 1000
@@ -156,25 +160,52 @@ def outputs_from_wire(result: StepResult, param_set: str) -> list[df.EdgeOutput]
     ]
 
 
-def agent_rng(agent_id: int, *, seed: int | None, key_seed: bytes | None) -> CryptoRng:
-    """The agent's random stream: from its key file, from a test seed, or fresh from the OS.
+def agent_rng(agent_id: int, *, insecure_key_seed: int | None, key_seed: bytes | None) -> CryptoRng:
+    """The agent's random stream: from its key file, fresh from the OS, or (insecure) a seed.
 
-    With ``seed`` the stream is the one ``heform simulate --seed`` gives agent ``agent_id``
-    (root.spawn per agent in order): the same key and evaluation keys, so the live run's
-    decrypted integers are those of the in-process run. (Its ciphertexts differ once the zero
-    pool, which the in-process run does not use, draws from its own stream.)
+    The default is the OS: nothing public, not the world seed nor the agent id, determines a
+    key. With ``insecure_key_seed`` the stream is the one ``heform simulate
+    --insecure-key-seed`` gives agent ``agent_id`` (root.spawn per agent in order): anyone who
+    knows the seed rebuilds the secret key, so it is for tests and demonstrations only.
+    Results never need it: decryptions are exact, so a run's integers do not depend on the key.
     """
     if key_seed is not None:
         from agent_client.keyfile import KeyThenFreshRng
 
         return KeyThenFreshRng(key_seed)
-    if seed is not None:
-        root = CryptoRng.from_seed(seed)
+    if insecure_key_seed is not None:
+        root = CryptoRng.from_seed(insecure_key_seed)
         rng = root.spawn("agent-0")
         for j in range(1, agent_id + 1):
             rng = root.spawn(f"agent-{j}")
         return rng
     return CryptoRng()
+
+
+def trusted_edges(config: AgentConfig) -> TrustedEdges | None:
+    """The edge keys this agent obeys (None only with insecure_accept_unsigned).
+
+    ValueError (a TrustFileError for a bad file) when no key is given: an agent that acted on
+    any reply on the bus could be steered by anyone who can publish there.
+    """
+    keys = list(config.trusted_edge_keys)
+    if config.trust_file is not None:
+        from agent_client.trust import load_trust_file
+
+        keys += list(load_trust_file(config.trust_file).keys)
+    if keys:
+        return TrustedEdges.of(keys)
+    if config.insecure_accept_unsigned:
+        log.warning(
+            "agent %d: INSECURE: acting on unsigned edge replies; anyone on the bus can steer"
+            " this robot (tests only)",
+            config.agent_id,
+        )
+        return None
+    raise TrustFileError(
+        "no trusted edge key: pass --trust FILE (heform up writes one; heform edge"
+        " --signing-key PATH writes PATH.pub) or, for tests only, --insecure-accept-unsigned"
+    )
 
 
 def percentile(values: Sequence[float], q: float) -> float | None:
@@ -200,6 +231,8 @@ class _Mailbox:
     late: int = 0
     late_errors: int = 0
     rejected: int = 0
+    #: replies dropped unread: no signature, or not a trusted edge's for this request
+    unauthenticated: int = 0
     resent: int = 0
 
 
@@ -214,6 +247,8 @@ class EdgeClient:
         faults: FaultConfig | None = None,
         *,
         largest_step_bytes: int = 0,
+        trusted: TrustedEdges | None = None,
+        key_set_id: str | None = None,
     ) -> None:
         import zenoh
 
@@ -221,6 +256,9 @@ class EdgeClient:
 
         self.fleet = K.validate_fleet(fleet)
         self.agent_id = agent_id
+        # None: unsigned replies accepted (insecure_accept_unsigned); else only signed ones.
+        self.trusted = trusted
+        self.key_set_id = key_set_id
         self.box = _Mailbox()
         # Replies first: our subscriptions reach the router before our first request does.
         self._subs = [
@@ -245,15 +283,44 @@ class EdgeClient:
         )
 
     # -- callbacks (zenoh threads) --------------------------------------------------------------
+    def _signed(
+        self,
+        sample: zenoh.Sample,
+        payload: bytes,
+        msg_type: ReplyType,
+        key_sets: tuple[str | None, ...],
+        seq: int | None,
+    ) -> bool:
+        """True if a trusted edge signed this reply to this agent's request; else count it."""
+        trusted = self.trusted
+        if trusted is None:
+            return True
+        att = None if sample.attachment is None else sample.attachment.to_bytes()
+        for ksid in key_sets:
+            if trusted.verify(att, self.fleet, msg_type, self.agent_id, ksid, seq, payload):
+                return True
+        with self.box.cond:
+            self.box.unauthenticated += 1
+            count = self.box.unauthenticated
+        if count == 1 or count % UNAUTHENTICATED_LOG_EVERY == 0:
+            log.warning(
+                "dropped %s %s reply (%s; seq %s): not signed by a trusted edge",
+                count, msg_type, "no signature" if att is None else "bad signature", seq,
+            )  # fmt: skip
+        return False
+
     def _on_result(self, sample: zenoh.Sample) -> None:
+        payload = sample.payload.to_bytes()
         try:
-            res = decode(sample.payload.to_bytes(), StepResult)
+            res = decode(payload, StepResult)
             if res.agent_id != self.agent_id:
                 raise ProtocolError(ErrorCode.MALFORMED, "result for another agent")
         except ProtocolError as exc:
             with self.box.cond:
                 self.box.rejected += 1
             log.warning("rejected a result: %s", exc)
+            return
+        if not self._signed(sample, payload, "result", (self.key_set_id,), res.seq):
             return
         with self.box.cond:
             if res.seq in self.box.waiting:
@@ -263,10 +330,14 @@ class EdgeClient:
                 self.box.late += 1  # after its deadline, or a second edge's duplicate
 
     def _on_error(self, sample: zenoh.Sample) -> None:
+        payload = sample.payload.to_bytes()
         try:
-            err = decode(sample.payload.to_bytes(), ErrorMessage)
+            err = decode(payload, ErrorMessage)
         except ProtocolError as exc:
             log.warning("rejected an error message: %s", exc)
+            return
+        # An edge names the request's key set, or none if it could not read one.
+        if not self._signed(sample, payload, "error", (self.key_set_id, None), err.seq):
             return
         with self.box.cond:
             if err.seq is not None and err.seq not in self.box.waiting:
@@ -277,10 +348,15 @@ class EdgeClient:
             self.box.cond.notify_all()
 
     def _on_ack(self, sample: zenoh.Sample) -> None:
+        payload = sample.payload.to_bytes()
         try:
-            ack = decode(sample.payload.to_bytes(), RegisterAck)
+            ack = decode(payload, RegisterAck)
         except ProtocolError as exc:
             log.warning("rejected a register ack: %s", exc)
+            return
+        if ack.agent_id != self.agent_id or not self._signed(
+            sample, payload, "register_ack", (ack.key_set_id,), None
+        ):
             return
         with self.box.cond:
             self.box.acks[ack.key_set_id] = ack
@@ -448,8 +524,20 @@ class AgentConfig:
     deadline_ms: float | None = None
     lockstep: bool = False
     ts: float = 0.1
-    seed: int | None = None
+    #: the world seed: picks the graph of ``rigid:N`` (as heform sim --seed); never the keys
+    seed: int = 0
+    #: keys from this public seed instead of the OS: anyone can rebuild them (tests only)
+    insecure_key_seed: int | None = None
     key_file: Path | None = None
+    #: trust file of the edge keys whose signed replies this agent acts on (agent_client/trust)
+    trust_file: Path | None = None
+    #: raw 32-byte edge public keys trusted besides the trust file's
+    trusted_edge_keys: tuple[bytes, ...] = ()
+    #: act on unsigned replies too: anyone on the bus can then steer the robot (tests only)
+    insecure_accept_unsigned: bool = False
+    #: compare each decryption with the integer the agent expects (the edge's work, in the
+    #: clear, done again); range and noise checks run either way
+    verify: bool = True
     register_timeout_s: float = DEFAULT_REGISTER_TIMEOUT_S
     #: Enc2 zero blocks precomputed between steps; None: :data:`AUTO_POOL_STEPS` steps' worth
     pool_capacity: int | None = None
@@ -477,7 +565,7 @@ class AgentConfig:
             None if self.mu is None else list(self.mu),
             gains=ControlGains(ts=self.ts),
             estimator=self.estimator,
-            seed=self.seed or 0,
+            seed=self.seed,
         )
         if not 0 <= self.agent_id < s.graph.n_agents:
             raise ValueError(
@@ -514,6 +602,8 @@ class AgentMetrics:
     #: round-trip time of each warm-up step (None: no answer within WARM_UP_TIMEOUT_S)
     warm_up_ms: list[float | None] = field(default_factory=list)
     errors: dict[str, int] = field(default_factory=dict)
+    #: results that decrypted but failed a check (see EncryptedAgent._check): never applied
+    rejected_results: int = 0
     mu_hat_max_abs_diff_vs_plain: float = 0.0
     last_t: int | None = None
     #: (t, μ̂ after step t on every estimating edge), at most TRACE_MAX_STEPS entries
@@ -539,26 +629,33 @@ class AgentDaemon:
         self.scenario = scenario
         self.law = scenario.agent_law(config.agent_id)
         self.params: ParamSet = get_preset(config.preset)
+        self.trusted = trusted_edges(config)
         key_seed = None
+        if config.key_file is not None and config.insecure_key_seed is not None:
+            raise ValueError("--key-file and --insecure-key-seed exclude each other")
         if config.key_file is not None:
             from agent_client.keyfile import load_or_create
 
             key_seed = load_or_create(
                 config.key_file, agent_id=config.agent_id, param_set=self.params.name
             )
-        elif config.seed is not None:
+        elif config.insecure_key_seed is not None:
             log.warning(
-                "agent %d: keys from --seed %d: reproducible, for tests only",
+                "agent %d: INSECURE: keys from the public seed --insecure-key-seed %d; anyone"
+                " who knows it decrypts everything this agent sends (tests only)",
                 config.agent_id,
-                config.seed,
+                config.insecure_key_seed,
             )
-        rng = agent_rng(config.agent_id, seed=config.seed, key_seed=key_seed)
+        rng = agent_rng(
+            config.agent_id, insecure_key_seed=config.insecure_key_seed, key_seed=key_seed
+        )
         self.agent = EncryptedAgent(
             self.law,
             self.params,
             mode=config.mode,
             rng=rng,
             estimator=scenario.estimator,
+            verify=config.verify,
         )
         refresh: Callable[[], None] | None = getattr(rng, "refresh", None)
         if refresh is not None:
@@ -588,6 +685,8 @@ class AgentDaemon:
             config.agent_id,
             faults=config.faults,
             largest_step_bytes=step_request_bytes(self.agent.ctx, len(self.law.edges)),
+            trusted=self.trusted,
+            key_set_id=self.key_set_id,
         )
         self.metrics = AgentMetrics()
         self._seq = time.time_ns() // SEQ_CLOCK_NS_PER_SEQ
@@ -752,12 +851,21 @@ class AgentDaemon:
             log.error("step %d: edge refused the request: %s: %s", t, code.value, reply.message)
             break
         compute_ms = 1000.0 * (time.perf_counter() - received)
+        rejected = False
         if result is not None and time.monotonic() <= deadline:
-            u = self.agent.finish(outputs_from_wire(result, self.params.name), private)
-            self._after_success(m)
-            self._last_u = u
-            return StepOutcome(t, u, "ok", latency_ms, compute_ms, missed=False)
-        self.metrics.missed_deadlines += 1
+            try:
+                u = self.agent.finish(outputs_from_wire(result, self.params.name), private)
+            except (ResultRejected, ProtocolError, ValueError) as exc:
+                # Never applied: u, ξ̄̄ and μ̂ stay where they were; the step counts as lost.
+                rejected = True
+                self.metrics.rejected_results += 1
+                log.error("step %d: result from edge %s rejected: %s", t, result.edge_id, exc)
+            else:
+                self._after_success(m)
+                self._last_u = u
+                return StepOutcome(t, u, "ok", latency_ms, compute_ms, missed=False)
+        if not rejected:
+            self.metrics.missed_deadlines += 1
         # On the sim link "hold" means "stand still this step"; holding the last command is
         # re-sending its velocity as a normal command (a zero-order hold).
         if cfg.on_deadline == "hold":
@@ -765,7 +873,9 @@ class AgentDaemon:
         else:
             u, status = np.zeros(2), "hold"
         log.warning(
-            "step %d: no result within the %.0f ms deadline: %s", t, cfg.deadline_s * 1000,
+            "step %d: %s: %s", t,
+            "result rejected" if rejected
+            else f"no result within the {cfg.deadline_s * 1000:.0f} ms deadline",
             "holding the last command" if cfg.on_deadline == "hold" else "standing still",
         )  # fmt: skip
         return StepOutcome(t, u, status, latency_ms, compute_ms, missed=True)
@@ -819,6 +929,9 @@ class AgentDaemon:
             "mode": self.config.mode,
             "lockstep": self.config.lockstep,
             "security_note": self.params.security_note,
+            "security_bits": round(self.params.security.bits, 1),
+            "demonstration": self.params.demonstration,
+            "insecure_key_seed": self.config.insecure_key_seed,
             "key_set_id": self.key_set_id,
             "measurements": m.measurements,
             "steps": m.steps,
@@ -832,6 +945,8 @@ class AgentDaemon:
             "warm_up_ms": [None if t is None else round(t, 3) for t in m.warm_up_ms],
             "edge_errors": dict(m.errors),
             "late_results": self.edge.box.late,
+            "unauthenticated_replies": self.edge.box.unauthenticated,
+            "trusted_edge_keys": [] if self.trusted is None else self.trusted.fingerprints(),
             "late_errors": self.edge.box.late_errors,
             "resent_steps": self.edge.box.resent,
             "latency_ms_p50": percentile(lat, 50),
@@ -845,6 +960,8 @@ class AgentDaemon:
             "mu_hat_plain_final": {self.labels[k]: v for k, v in self.shadow.mu_hat().items()},
             "mu_hat_max_abs_diff_vs_plain": m.mu_hat_max_abs_diff_vs_plain,
             "decrypt_errors": self.agent.decrypt_errors,
+            "rejected_results": m.rejected_results,
+            "verify": self.config.verify,
             "noise_bits_used_max": self.agent.noise_bits_used_max,
             "noise_bits_budget": math.log2(self.params.L / 2),
             "predicted_first_wrong_decryption_step": watch.predicted_failure_step(),

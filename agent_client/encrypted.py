@@ -38,6 +38,19 @@ class NoiseBudgetWarning(UserWarning):
     """The estimator state's noise approaches L/2 (evolve mode): refresh or re-key soon."""
 
 
+class ResultRejected(ValueError):
+    """A step's result failed a check and was not applied (u, ξ̄̄ and μ̂ did not move).
+
+    ``checks`` names what failed: ``mismatch`` (a decryption is not the integer the agent
+    expects; only with ``verify``), ``range`` (a value no quantised input can produce),
+    ``noise`` (noise beyond the worst case of its chain).
+    """
+
+    def __init__(self, message: str, checks: frozenset[str]) -> None:
+        super().__init__(message)
+        self.checks = checks
+
+
 @dataclass
 class _EdgePrivate:
     """What the agent remembers about one edge of the step in flight (never sent)."""
@@ -146,6 +159,16 @@ class EncryptedAgent:
         self._xi_int: dict[int, int] = dict.fromkeys(law.estimating_edges, 0)
         self._mu_hat: dict[int, float] = dict.fromkeys(law.estimating_edges, 0.0)
         self.noise_watch = NoiseWatch(budget=params.L // 2)
+        # Worst-case |noise| of each checked result: anything beyond it was not computed by
+        # the law on our ciphertexts. _xi_noise_max bounds the state ciphertext we hold (sent
+        # back in evolve mode): one step's worst more per accepted step.
+        enc_ = self.encoding
+        self._chain_noise_max = enc_.chain_noise_worst(params)
+        self._state_step_noise_max = enc_.per_step_state_noise_worst(params, gains)
+        self._xi_noise_max: dict[int, int] = dict.fromkeys(law.estimating_edges, params.error_max)
+        self._grad_max = enc_.gradient_product_bound
+        self._comp_max = enc_.compensation_product_bound
+        self.rejected_results = 0
         self.decrypt_errors = 0
         self.noise_bits_used_max = 0.0
         self.steps = 0
@@ -295,29 +318,76 @@ class EncryptedAgent:
                     raise ValueError(f"estimator results for {pe.label} missing")
                 parts.extend([out.compensation, out.xi_next])
         ints, noises = self._dec_all(parts)
+        failed = self._check(private, ints, noises)
+        if failed:
+            self.rejected_results += 1
+            what = "; ".join(msg for _, msg in failed[:3])
+            log.error("step result rejected, not applied: %s", what)
+            raise ResultRejected(what, frozenset(kind for kind, _ in failed))
         u = np.zeros(2)
         at = 0
         for pe in private.edges:
             out = by_label[pe.label]
-            g_int, g_noise = ints[at : at + 2], noises[at : at + 2]
+            g_int = ints[at : at + 2]
             at += 2
-            self._note(g_int.tolist(), pe.expect_grad, g_noise)
             u -= pe.sign * g_int.astype(float) / pe.scale_grad
             if pe.expect_comp is not None and pe.scale_comp is not None:
                 assert out.xi_next is not None
-                h_int, h_noise = ints[at : at + 2], noises[at : at + 2]
+                h_int = ints[at : at + 2]
                 xi_val, xi_noise = int(ints[at + 2]), noises[at + 2 : at + 3]
                 at += 3
-                self._note(h_int.tolist(), pe.expect_comp, h_noise)
                 u += h_int.astype(float) / pe.scale_comp
-                self._note([xi_val], [pe.expect_xi], xi_noise)
                 self._xi_int[pe.edge] = xi_val
                 self._xi_ct[pe.edge] = out.xi_next
                 self._mu_hat[pe.edge] = self.encoding.s1 * self.encoding.s2 * xi_val
                 if self.mode == "evolve":
+                    self._xi_noise_max[pe.edge] += self._state_step_noise_max
                     self.noise_watch.record(self.steps + 1, int(np.abs(xi_noise).max()))
+        bits = math.log2(float(np.abs(noises).max()) + 1.0) if noises.size else 0.0
+        self.noise_bits_used_max = max(self.noise_bits_used_max, bits)
         self.steps += 1
         return u
+
+    def _check(
+        self, private: StepPrivate, ints: npt.NDArray, noises: npt.NDArray
+    ) -> list[tuple[str, str]]:
+        """(check, message) of everything wrong with a step's decrypted results, in order.
+
+        Range and noise bounds hold for any result the law computes on this step's
+        ciphertexts, so they are checked always; the exact expected integers only with
+        ``verify`` (the plaintext products: cheap here, but the edge's work done twice).
+        """
+        failed: list[tuple[str, str]] = []
+        half_l = self.params.L // 2
+        enc = self.encoding
+        at = 0
+        for pe in private.edges:
+            parts: list[tuple[str, int, Sequence[int | None], int, int]] = [
+                ("gradient", 2, pe.expect_grad, self._grad_max, self._chain_noise_max)
+            ]
+            if pe.expect_comp is not None and pe.scale_comp is not None:
+                parts.append(
+                    ("compensation", 2, pe.expect_comp, self._comp_max, self._chain_noise_max)
+                )
+                xi_max = math.floor(enc.mu_max / (enc.s1 * enc.s2))
+                sent = (
+                    self._xi_noise_max[pe.edge] if self.mode == "evolve" else self.params.error_max
+                )
+                xi_noise_max = sent + self._state_step_noise_max
+                parts.append(("xi_next", 1, [pe.expect_xi], xi_max, xi_noise_max))
+            for name, width, expected, value_max, noise_max in parts:
+                got = [int(v) for v in ints[at : at + width]]
+                noise = int(np.abs(noises[at : at + width]).max())
+                at += width
+                where = f"edge {pe.label} {name}"
+                if self.verify and got != list(expected):
+                    self.decrypt_errors += 1
+                    failed.append(("mismatch", f"{where}: got {got}, expected {list(expected)}"))
+                if any(abs(v) > value_max for v in got):
+                    failed.append(("range", f"{where}: {got} outside ±{value_max}"))
+                if noise_max < half_l and noise > noise_max:
+                    failed.append(("noise", f"{where}: noise {noise} beyond its bound {noise_max}"))
+        return failed
 
     def _dec_all(self, parts: Sequence[Ciphertext]) -> tuple[npt.NDArray, npt.NDArray]:
         """(Dec, noise) of every ciphertext of ``parts``, flattened in order."""
@@ -328,13 +398,6 @@ class EncryptedAgent:
         both = Ciphertext(self.params, flat[0] if len(flat) == 1 else np.concatenate(flat))
         m, e = self.ctx.dec_with_noise(self._sk, both)
         return m.reshape(-1), e.reshape(-1)
-
-    def _note(self, got: list[int], expected: Sequence[int | None], noise: npt.NDArray) -> None:
-        bits = math.log2(float(np.abs(noise).max()) + 1.0)
-        self.noise_bits_used_max = max(self.noise_bits_used_max, bits)
-        if self.verify and list(got) != list(expected):
-            self.decrypt_errors += 1
-            log.error("decryption mismatch: got %s, expected %s", got, expected)
 
     def close(self) -> None:
         """Stop the zero pool, if any."""
@@ -358,14 +421,18 @@ class EncryptedController:
         scenario: object,
         preset: str | ParamSet = "paper",
         mode: StateMode = "evolve",
-        seed: int | None = None,
+        key_seed: int | None = None,
         *,
         encoding: Encoding | None = None,
         evaluator: Evaluator = evaluate_step,
     ) -> None:
         params = get_preset(preset) if isinstance(preset, str) else preset
         log.warning("parameter set %s: %s", params.name, params.security_note)
-        root = CryptoRng.from_seed(seed) if seed is not None else CryptoRng()
+        # Keys from the OS unless a test asks for a public seed: decryptions are exact, so the
+        # run's integers (and every figure) are the same whatever the keys.
+        if key_seed is not None:
+            log.warning("INSECURE: keys from the public seed %d (tests only)", key_seed)
+        root = CryptoRng.from_seed(key_seed) if key_seed is not None else CryptoRng()
         graph = scenario.graph  # type: ignore[attr-defined]
         self.scenario = scenario
         self.params = params
@@ -393,7 +460,10 @@ class EncryptedController:
             t0 = time.perf_counter()
             results = self.evaluator(agent.ctx, agent.eval_keys, inputs)
             self.eval_seconds += time.perf_counter() - t0
-            out.append(agent.finish(results, private))
+            try:
+                out.append(agent.finish(results, private))
+            except ResultRejected:
+                out.append(np.zeros(2))  # not applied: the robot stands still this step
         return out
 
     def mu_hat(self) -> dict[int, float]:
@@ -412,6 +482,7 @@ class EncryptedController:
             "noise_bits_used_max": max(a.noise_bits_used_max for a in self.agents),
             "noise_bits_budget": math.log2(self.params.L / 2),
             "decrypt_errors": sum(a.decrypt_errors for a in self.agents),
+            "rejected_results": sum(a.rejected_results for a in self.agents),
             "noise_growth_per_step": max((w.growth_per_step() for w in watches), default=0.0),
             "predicted_first_wrong_decryption_step": min(predicted) if predicted else None,
             "noise_warning_step": min(

@@ -32,7 +32,9 @@ from typing import TYPE_CHECKING, Any, Final, Literal
 
 from edge_server.cache import RegistrationCache
 from edge_server.replicas import ReplicaSet, peek_seq
+from edge_server.signing import load_or_create_signing_key, peek_key_set_id
 from protocol import keys as K
+from protocol.auth import EdgeSigner, ReplyType, format_public_key
 from protocol.codec import decode, encode, error_reply
 from protocol.control import dataflow as df
 from protocol.crypto import kernels
@@ -370,18 +372,30 @@ class EdgeConfig:
     status_period_s: float = DEFAULT_STATUS_PERIOD_S
     drain_s: float = DEFAULT_DRAIN_S
     metrics_out: Path | None = None
+    #: the reply-signing key (PKCS#8 PEM, 0600; made with PATH.pub if missing); None: a fresh
+    #: key for this run only, whose public half is logged for agents to pin
+    signing_key: Path | None = None
 
 
 class EdgeDaemon:
     """Subscribers, dispatcher threads, publishers, liveliness token and status of one edge."""
 
-    def __init__(self, session: zenoh.Session, config: EdgeConfig) -> None:
+    def __init__(
+        self, session: zenoh.Session, config: EdgeConfig, *, signer: EdgeSigner | None = None
+    ) -> None:
         K.validate_fleet(config.fleet)
         K.validate_edge_id(config.edge_id)
         if config.workers < 1:
             raise ValueError(f"workers must be >= 1, got {config.workers}")
         self.session = session
         self.config = config
+        if signer is None:
+            signer = (
+                EdgeSigner.generate()
+                if config.signing_key is None
+                else load_or_create_signing_key(config.signing_key)
+            )
+        self.signer = signer
         self.cache: RegistrationCache[Registration] = RegistrationCache(config.cache_size)
         self.metrics = EdgeMetrics()
         self._queue: queue.Queue[Task | None] = queue.Queue()
@@ -443,12 +457,13 @@ class EdgeDaemon:
         status = threading.Thread(target=self._status_loop, name="edge-status", daemon=True)
         status.start()
         log.info(
-            "edge %s serving fleet %r: %d %s worker(s), cache %d key sets",
+            "edge %s serving fleet %r: %d %s worker(s), cache %d key sets; replies signed by %s",
             cfg.edge_id,
             cfg.fleet,
             cfg.workers,
             cfg.pool,
             cfg.cache_size,
+            format_public_key(self.signer.public_key),
         )
 
     def stop(self) -> None:
@@ -474,7 +489,9 @@ class EdgeDaemon:
             if task is not None:
                 refused += 1
                 self._reply_error(
-                    task.agent_id, ProtocolError(ErrorCode.INTERNAL, "edge shutting down")
+                    task.agent_id,
+                    ProtocolError(ErrorCode.INTERNAL, "edge shutting down", seq=task.seq),
+                    key_set_id=peek_key_set_id(task.payload),
                 )
         for _ in self._threads:
             self._queue.put(None)
@@ -524,7 +541,11 @@ class EdgeDaemon:
                     self._latest_step[agent_id] = (task.arrival, task.seq)
         depth = self._queue.qsize()
         if depth >= MAX_QUEUE:
-            self._reply_error(agent_id, ProtocolError(ErrorCode.INTERNAL, "edge overloaded"))
+            self._reply_error(
+                agent_id,
+                ProtocolError(ErrorCode.INTERNAL, "edge overloaded", seq=task.seq),
+                key_set_id=peek_key_set_id(payload),
+            )
             return
         self._queue.put(task)
         with self.metrics.lock:
@@ -545,7 +566,9 @@ class EdgeDaemon:
                 return
             if self._stopped.is_set():
                 self._reply_error(
-                    task.agent_id, ProtocolError(ErrorCode.INTERNAL, "edge shutting down")
+                    task.agent_id,
+                    ProtocolError(ErrorCode.INTERNAL, "edge shutting down", seq=task.seq),
+                    key_set_id=peek_key_set_id(task.payload),
                 )
                 continue
             if self.replicas is not None and not self.replicas.serving(
@@ -562,10 +585,10 @@ class EdgeDaemon:
                 else:
                     self._handle_step(task, worker)
             except ProtocolError as exc:
-                self._reply_error(task.agent_id, exc)
+                self._reply_error(task.agent_id, exc, key_set_id=peek_key_set_id(task.payload))
             except Exception as exc:
                 log.exception("internal error serving agent %d", task.agent_id)
-                self._reply_error(task.agent_id, exc)
+                self._reply_error(task.agent_id, exc, key_set_id=peek_key_set_id(task.payload))
             finally:
                 with self._in_flight_lock:
                     self._in_flight -= 1
@@ -594,6 +617,7 @@ class EdgeDaemon:
                 agent_id=task.agent_id,
             ),
             level=logging.DEBUG,  # routine under overload: counted in the metrics instead
+            key_set_id=peek_key_set_id(task.payload),
         )
         return True
 
@@ -632,7 +656,14 @@ class EdgeDaemon:
         ack = RegisterAck(
             agent_id=reg.agent_id, key_set_id=reg.key_set_id, edge_id=self.config.edge_id
         )
-        self._publish(K.register_ack_key(self.config.fleet, reg.agent_id), encode(ack))
+        self._publish_reply(
+            K.register_ack_key(self.config.fleet, reg.agent_id),
+            encode(ack),
+            "register_ack",
+            reg.agent_id,
+            reg.key_set_id,
+            None,
+        )
 
     def _handle_step(self, task: Task, worker: InlineWorker | ProcessWorker) -> None:
         depth = self._queue.qsize()
@@ -682,7 +713,14 @@ class EdgeDaemon:
                 ErrorCode.UNKNOWN_KEY_SET, "key set evicted: register again", seq=req.seq
             )
         data = worker.step(reg, req, task.payload)
-        self._publish(K.result_key(self.config.fleet, req.agent_id), data)
+        self._publish_reply(
+            K.result_key(self.config.fleet, req.agent_id),
+            data,
+            "result",
+            req.agent_id,
+            req.key_set_id,
+            req.seq,
+        )
         service_ms = 1000.0 * (time.perf_counter() - task.received)
         eval_ms = _eval_ms(data)
         with self.metrics.lock:
@@ -722,8 +760,31 @@ class EdgeDaemon:
     def _publish(self, key: str, data: bytes) -> None:
         self._publisher(key).put(data)
 
-    def _reply_error(self, agent_id: int, exc: BaseException, level: int = logging.INFO) -> None:
-        """Send the typed ErrorMessage for a refused request (never raises)."""
+    def _publish_reply(
+        self,
+        key: str,
+        data: bytes,
+        msg_type: ReplyType,
+        agent_id: int,
+        key_set_id: str | None,
+        seq: int | None,
+    ) -> None:
+        """Publish a reply to an agent with its signature attached (protocol/auth.py)."""
+        att = self.signer.attachment(self.config.fleet, msg_type, agent_id, key_set_id, seq, data)
+        self._publisher(key).put(data, attachment=att)
+
+    def _reply_error(
+        self,
+        agent_id: int,
+        exc: BaseException,
+        level: int = logging.INFO,
+        *,
+        key_set_id: str | None = None,
+    ) -> None:
+        """Send the typed, signed ErrorMessage for a refused request (never raises).
+
+        ``key_set_id`` is the request's, when it names one: the signature covers it.
+        """
         msg: ErrorMessage = error_reply(exc, agent_id=agent_id)
         self.metrics.error(msg.code.value)
         log.log(
@@ -739,11 +800,16 @@ class EdgeDaemon:
 
             # No declared publisher: any sender can name any agent id, and each declared key
             # costs the session ~6 KiB for good, even undeclared (tests/test_fuzz_edge.py).
+            data = encode(msg)
+            att = self.signer.attachment(
+                self.config.fleet, "error", agent_id, key_set_id, msg.seq, data
+            )
             self.session.put(
                 K.error_key(self.config.fleet, agent_id),
-                encode(msg),
+                data,
                 congestion_control=zenoh.CongestionControl.BLOCK,
                 express=True,
+                attachment=att,
             )
         except Exception:
             log.exception("could not publish an error reply to agent %d", agent_id)
@@ -806,9 +872,11 @@ def run_edge(
     config: EdgeConfig,
     stop: threading.Event,
     on_ready: Callable[[EdgeDaemon], None] | None = None,
+    *,
+    signer: EdgeSigner | None = None,
 ) -> EdgeDaemon:
     """Start an edge on ``session``, serve until ``stop`` is set, then shut it down."""
-    daemon = EdgeDaemon(session, config)
+    daemon = EdgeDaemon(session, config, signer=signer)
     daemon.start()
     try:
         if on_ready is not None:

@@ -27,10 +27,13 @@ from typing import Any, Final
 
 import zenoh
 
+from agent_client.trust import write_trust_file
+from edge_server.signing import create_signing_key
 from heform.supervisor import free_port, port_accepting
 from heform.zenoh_config import ZenohOptions, open_session
 from protocol import keys as K
 from protocol import sim_messages as S
+from protocol.auth import format_public_key
 from protocol.codec import decode
 from protocol.messages import ErrorMessage, RegisterAck, StepResult
 
@@ -313,7 +316,8 @@ class Fleet:
         proc = self.spawn(
             edge_id,
             ["edge", "--connect", self.endpoint, "--fleet", self.fleet, "--edge-id", edge_id,
-             "--metrics-out", str(self.dir / f"{edge_id}.json"), "--log-level", "INFO", *extra],
+             "--metrics-out", str(self.dir / f"{edge_id}.json"), "--log-level", "INFO",
+             "--signing-key", str(self.signing_key), *extra],
         )  # fmt: skip
         if wait:
             wait_until(
@@ -324,6 +328,24 @@ class Fleet:
             assert proc.alive(), proc.tail()
         return proc
 
+    @property
+    def signing_key(self) -> Path:
+        """One reply-signing key for every edge of the fleet (made on first use)."""
+        path = self.dir / "edge-signing.key"
+        if not path.exists():
+            write_trust_file(
+                self.trust_file, [format_public_key(create_signing_key(path).public_key)]
+            )
+        return path
+
+    @property
+    def trust_file(self) -> Path:
+        """The agents' trust file: the fleet's edge key."""
+        path = self.dir / "trusted-edges.txt"
+        if not path.exists():
+            _ = self.signing_key
+        return path
+
     def agent_metrics_path(self, i: int, tag: str = "") -> Path:
         """Where agent i writes its metrics."""
         return self.dir / f"agent{i}{tag}.json"
@@ -333,7 +355,7 @@ class Fleet:
     ) -> Proc:
         """Agent ``i`` (0-based) with --seed keys unless ``seed`` is None."""
         argv = ["agent", "--id", str(i), "--connect", self.endpoint, "--fleet", self.fleet,
-                "--rerun", "off", "--log-level", "INFO",
+                "--rerun", "off", "--log-level", "INFO", "--trust", str(self.trust_file),
                 "--metrics-out", str(self.agent_metrics_path(i, tag)), *extra]  # fmt: skip
         if seed is not None:
             argv += ["--seed", str(seed)]

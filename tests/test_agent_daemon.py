@@ -12,6 +12,7 @@ import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any, Final
 
 import numpy as np
 import pytest
@@ -34,14 +35,24 @@ from agent_client.keyfile import (  # noqa: E402
     load_or_create,
     read_seed,
 )
+from agent_client.trust import write_trust_file  # noqa: E402
+from edge_server.signing import create_signing_key  # noqa: E402
 from heform.supervisor import free_port, port_accepting, wait_for  # noqa: E402
 from heform.zenoh_config import ZenohOptions, open_session  # noqa: E402
 from protocol import keys as K  # noqa: E402
 from protocol import sim_messages as S  # noqa: E402
+from protocol.auth import EdgeSigner, format_public_key  # noqa: E402
 from protocol.codec import decode, encode  # noqa: E402
 from protocol.control.scenario import paper_scenario  # noqa: E402
 from protocol.crypto.params import get_preset  # noqa: E402
-from protocol.messages import Register, RegisterAck, key_set_id  # noqa: E402
+from protocol.crypto.rng import CryptoRng  # noqa: E402
+from protocol.messages import (  # noqa: E402
+    ErrorMessage,
+    Register,
+    RegisterAck,
+    StepResult,
+    key_set_id,
+)
 from sim.runner import make_world  # noqa: E402
 
 PY = [sys.executable, "-m", "heform"]
@@ -92,16 +103,34 @@ def test_same_key_file_same_key_set_but_fresh_encryption_randomness(tmp_path: Pa
     assert inputs[0] != inputs[1]  # but never reuses encryption randomness
 
 
-def test_seeded_agents_match_the_in_process_controller() -> None:
-    """--seed S gives agent i exactly the key heform simulate --seed S gives it."""
+def test_insecure_key_seed_agents_match_the_in_process_controller() -> None:
+    """--insecure-key-seed S gives agent i exactly the key heform simulate gives it with S."""
     scenario = paper_scenario()
-    ctrl = EncryptedController(scenario, "paper", seed=5)
+    ctrl = EncryptedController(scenario, "paper", key_seed=5)
     for i in range(3):
         a = EncryptedAgent(scenario.agent_law(i), get_preset("paper"),
-                           rng=agent_rng(i, seed=5, key_seed=None))  # fmt: skip
+                           rng=agent_rng(i, insecure_key_seed=5, key_seed=None))  # fmt: skip
         ours = key_set_id(eval_keys_to_wire(a.eval_keys))
         theirs = key_set_id(eval_keys_to_wire(ctrl.agents[i].eval_keys))
         assert ours == theirs
+
+
+def test_default_keys_come_from_the_os_not_from_the_world_seed() -> None:
+    """Without --insecure-key-seed, two agents on the same world seed get different keys, and
+    neither is the key any small public seed would give."""
+    scenario = paper_scenario()
+    law, params = scenario.agent_law(1), get_preset("paper")
+
+    def ksid(rng: CryptoRng) -> str:
+        a = EncryptedAgent(law, params, rng=rng, estimator=scenario.estimator)
+        return key_set_id(eval_keys_to_wire(a.eval_keys))
+
+    default = [ksid(agent_rng(1, insecure_key_seed=None, key_seed=None)) for _ in range(2)]
+    assert default[0] != default[1]
+    seeded = {ksid(agent_rng(1, insecure_key_seed=s, key_seed=None)) for s in range(8)}
+    assert len(seeded) == 8 and not seeded & set(default)
+    # The daemon's config: the world seed is not a key seed.
+    assert AgentConfig(trusted_edge_keys=TRUST, agent_id=1, seed=0).insecure_key_seed is None
 
 
 # -- with a router -----------------------------------------------------------------------------
@@ -129,6 +158,26 @@ def session(router: str) -> Iterator[zenoh.Session]:
     s.close()
 
 
+#: the fake edges' signing key; every agent of this module trusts it
+SIGNER: Final = EdgeSigner.generate()
+TRUST: Final = (SIGNER.public_key,)
+
+
+def signed_put(
+    session: zenoh.Session,
+    key: str,
+    msg: RegisterAck | StepResult | ErrorMessage,
+    key_set_id: str | None,
+    signer: EdgeSigner = SIGNER,
+) -> None:
+    """Publish an edge reply as the real edge does: with its Ed25519 signature attached."""
+    data = encode(msg)
+    fleet = key.split("/")[1]
+    seq = getattr(msg, "seq", None)
+    att = signer.attachment(fleet, msg.type, msg.agent_id or 0, key_set_id, seq, data)
+    session.put(key, data, attachment=att)
+
+
 class AckOnlyEdge:
     """A fake edge that acknowledges registrations and never answers a step."""
 
@@ -144,7 +193,7 @@ class AckOnlyEdge:
     def _on_register(self, sample: zenoh.Sample) -> None:
         reg = decode(sample.payload.to_bytes(), Register)
         ack = RegisterAck(agent_id=reg.agent_id, key_set_id=reg.key_set_id, edge_id="fake")
-        self.session.put(K.register_ack_key(self.fleet, reg.agent_id), encode(ack))
+        signed_put(self.session, K.register_ack_key(self.fleet, reg.agent_id), ack, reg.key_set_id)
 
     def _on_step(self, _sample: zenoh.Sample) -> None:
         self.steps += 1
@@ -160,7 +209,14 @@ def test_missed_deadline_holds_or_stops(
 ) -> None:
     fleet = f"deadline-{on_deadline}"
     fake = AckOnlyEdge(session, fleet)
-    cfg = AgentConfig(agent_id=0, fleet=fleet, deadline_ms=150, on_deadline=on_deadline, seed=1)
+    cfg = AgentConfig(
+        trusted_edge_keys=TRUST,
+        agent_id=0,
+        fleet=fleet,
+        deadline_ms=150,
+        on_deadline=on_deadline,
+        seed=1,
+    )
     daemon = AgentDaemon(session, cfg)
     try:
         daemon.register(timeout_s=10)
@@ -210,11 +266,13 @@ class LosesFirstCopyEdge(AckOnlyEdge):
         self.copies[req.seq] = self.copies.get(req.seq, 0) + 1
         if self.copies[req.seq] != 2:
             return
-        err = ErrorMessage(code=ErrorCode.DUPLICATE_SEQ, message="under way", seq=req.seq)
-        self.session.put(K.error_key(self.fleet, req.agent_id), encode(err))
+        err = ErrorMessage(
+            code=ErrorCode.DUPLICATE_SEQ, message="under way", seq=req.seq, agent_id=req.agent_id
+        )
+        signed_put(self.session, K.error_key(self.fleet, req.agent_id), err, req.key_set_id)
         keys, ps = self.keys[req.key_set_id]
         result = compute_result(req, keys, ps, "fake")  # type: ignore[arg-type]
-        self.session.put(K.result_key(self.fleet, req.agent_id), encode(result))
+        signed_put(self.session, K.result_key(self.fleet, req.agent_id), result, req.key_set_id)
 
 
 def test_a_lost_step_is_sent_again_within_a_long_deadline(session: zenoh.Session) -> None:
@@ -224,7 +282,7 @@ def test_a_lost_step_is_sent_again_within_a_long_deadline(session: zenoh.Session
 
     fleet = "resend"
     fake = LosesFirstCopyEdge(session, fleet)
-    cfg = AgentConfig(agent_id=0, fleet=fleet, lockstep=True, seed=1)
+    cfg = AgentConfig(trusted_edge_keys=TRUST, agent_id=0, fleet=fleet, lockstep=True, seed=1)
     daemon = AgentDaemon(session, cfg)
     try:
         assert cfg.deadline_s == LOCKSTEP_DEADLINE_MS / 1000
@@ -255,7 +313,7 @@ class AnsweringEdge(LosesFirstCopyEdge):
         self.steps += 1
         keys, ps = self.keys[req.key_set_id]
         result = compute_result(req, keys, ps, "fake")  # type: ignore[arg-type]
-        self.session.put(K.result_key(self.fleet, req.agent_id), encode(result))
+        signed_put(self.session, K.result_key(self.fleet, req.agent_id), result, req.key_set_id)
 
 
 def _agent_tokens(session: zenoh.Session, fleet: str) -> list[str]:
@@ -276,7 +334,12 @@ def test_warm_up_round_trips_change_nothing_and_precede_the_token(
             # A generous deadline: a cold first step on a loaded host can take > 90 ms (the
             # very cost the warm-up removes), and this test compares commands, not timing.
             cfg = AgentConfig(
-                agent_id=0, fleet=fleet, seed=5, warm_up_rounds=rounds, deadline_ms=5000.0
+                trusted_edge_keys=TRUST,
+                agent_id=0,
+                fleet=fleet,
+                seed=5,
+                warm_up_rounds=rounds,
+                deadline_ms=5000.0,
             )
             daemon = AgentDaemon(session, cfg)
             daemons.append(daemon)
@@ -314,7 +377,11 @@ def test_the_cli_default_warm_up_is_the_agents() -> None:
     import agent_client.daemon as D
     from heform.commands import agent as command
 
-    assert command.WARM_UP_ROUNDS == D.WARM_UP_ROUNDS == AgentConfig(agent_id=0).warm_up_rounds
+    assert (
+        command.WARM_UP_ROUNDS
+        == D.WARM_UP_ROUNDS
+        == AgentConfig(trusted_edge_keys=TRUST, agent_id=0).warm_up_rounds
+    )
 
 
 def test_warm_up_steps_go_around_injected_faults(session: zenoh.Session) -> None:
@@ -325,7 +392,9 @@ def test_warm_up_steps_go_around_injected_faults(session: zenoh.Session) -> None
     fleet = "warm-faults"
     edge = AnsweringEdge(session, fleet)
     faults = FaultConfig(drop_rate=1.0, seed=0)
-    cfg = AgentConfig(agent_id=0, fleet=fleet, seed=2, deadline_ms=200.0, faults=faults)
+    cfg = AgentConfig(
+        trusted_edge_keys=TRUST, agent_id=0, fleet=fleet, seed=2, deadline_ms=200.0, faults=faults
+    )
     daemon = AgentDaemon(session, cfg)
     try:
         daemon.register(timeout_s=10)
@@ -350,7 +419,14 @@ def test_a_large_step_goes_through_shared_memory_and_arrives_whole(
     # edge function decodes and answers them, so every byte arrived.
     fleet = "shm-n120"
     edge = AnsweringEdge(session, fleet)
-    cfg = AgentConfig(agent_id=0, fleet=fleet, preset="paper-N120", seed=3, pool_capacity=0)
+    cfg = AgentConfig(
+        trusted_edge_keys=TRUST,
+        agent_id=0,
+        fleet=fleet,
+        preset="paper-N120",
+        seed=3,
+        pool_capacity=0,
+    )
     daemon = AgentDaemon(session, cfg)
     try:
         assert daemon.edge.shm.enabled
@@ -377,7 +453,9 @@ def test_warm_up_without_an_answer_gives_up_after_one_round(
     monkeypatch.setattr(D, "WARM_UP_TIMEOUT_S", 0.3)
     fleet = "warm-silent"
     fake = AckOnlyEdge(session, fleet)
-    daemon = AgentDaemon(session, AgentConfig(agent_id=0, fleet=fleet, seed=1))
+    daemon = AgentDaemon(
+        session, AgentConfig(trusted_edge_keys=TRUST, agent_id=0, fleet=fleet, seed=1)
+    )
     try:
         daemon.register(timeout_s=10)
         t0 = time.monotonic()
@@ -391,7 +469,9 @@ def test_warm_up_without_an_answer_gives_up_after_one_round(
 
 
 def test_register_without_an_edge_times_out(session: zenoh.Session) -> None:
-    cfg = AgentConfig(agent_id=1, fleet="no-edge", register_timeout_s=1.0, seed=1)
+    cfg = AgentConfig(
+        trusted_edge_keys=TRUST, agent_id=1, fleet="no-edge", register_timeout_s=1.0, seed=1
+    )
     daemon = AgentDaemon(session, cfg)
     try:
         from agent_client.daemon import RegistrationError
@@ -410,9 +490,13 @@ def test_sim_link_loop_answers_repeats_and_leaves_on_done(
     """A hand-driven world: measurement 0 (twice), then the end of the run."""
     fleet = "simlink"
     edge_log = tmp_path / "edge.log"
+    key = tmp_path / "edge.key"
+    edge_trust = (create_signing_key(key).public_key,)
     with open(edge_log, "wb") as fh:
         edge = subprocess.Popen(
-            [*PY, "edge", "--connect", router, "--fleet", fleet], stdout=fh, stderr=fh
+            [*PY, "edge", "--connect", router, "--fleet", fleet, "--signing-key", str(key)],
+            stdout=fh,
+            stderr=fh,
         )
     commands: list[S.Command] = []
     got = threading.Condition()
@@ -427,7 +511,7 @@ def test_sim_link_loop_answers_repeats_and_leaves_on_done(
             assert got.wait_for(lambda: len(commands) >= n, 20.0), commands
 
     sub = session.declare_subscriber(S.command_key(fleet, 0), on_command)
-    cfg = AgentConfig(agent_id=0, fleet=fleet, lockstep=True, seed=2,
+    cfg = AgentConfig(trusted_edge_keys=edge_trust, agent_id=0, fleet=fleet, lockstep=True, seed=2,
                       metrics_out=tmp_path / "m.json")  # fmt: skip
     daemon = AgentDaemon(session, cfg)
     link = SimLink(session, fleet, 0)
@@ -477,9 +561,11 @@ def test_agent_process_exits_cleanly_on_sigterm_and_writes_metrics(
     sub = session.declare_subscriber(K.register_ack_key(fleet, 1), lambda _s: acks.set())
     metrics = tmp_path / "agent.json"
     key_file = tmp_path / "agent1.key"
+    trust = tmp_path / "trust.txt"
+    write_trust_file(trust, [format_public_key(SIGNER.public_key)])
     argv = [
         *PY, "agent", "--id", "1", "--connect", router, "--fleet", fleet, "--rerun", "off",
-        "--key-file", str(key_file), "--metrics-out", str(metrics),
+        "--key-file", str(key_file), "--metrics-out", str(metrics), "--trust", str(trust),
     ]  # fmt: skip
     log = tmp_path / "agent.log"
     with open(log, "wb") as fh:
@@ -509,7 +595,7 @@ def test_agent_process_refuses_a_loose_key_file(router: str, tmp_path: Path) -> 
     os.chmod(key_file, 0o644)
     r = subprocess.run(
         [*PY, "agent", "--id", "0", "--connect", router, "--rerun", "off",
-         "--key-file", str(key_file)],
+         "--key-file", str(key_file), "--insecure-accept-unsigned"],
         capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert r.returncode == 2
@@ -552,7 +638,11 @@ def test_auto_pool_holds_two_steps_within_64_mib(
     preset: str, graph: str, agent: int, want: int
 ) -> None:
     params = get_preset(preset)
-    law = AgentConfig(agent_id=agent, graph=graph).scenario().agent_law(agent)
+    law = (
+        AgentConfig(trusted_edge_keys=TRUST, agent_id=agent, graph=graph)
+        .scenario()
+        .agent_law(agent)
+    )
     got = auto_pool_capacity(law, params, None)
     assert got == want
     block = params.rows * (params.n + 1) * 2 * (-(-(params.q - 1).bit_length() // 16))
@@ -570,7 +660,9 @@ def test_a_restart_from_a_key_file_keeps_the_key_set_but_not_the_pooled_masks(
     m = make_world(paper_scenario()).measure()[0]
     ids, zs = [], []
     for pool in (None, None, 0):
-        cfg = AgentConfig(agent_id=0, key_file=key_file, pool_capacity=pool)
+        cfg = AgentConfig(
+            trusted_edge_keys=TRUST, agent_id=0, key_file=key_file, pool_capacity=pool
+        )
         daemon = AgentDaemon(session, cfg)
         try:
             ids.append(daemon.key_set_id)
@@ -586,3 +678,178 @@ def test_a_restart_from_a_key_file_keeps_the_key_set_but_not_the_pooled_masks(
             daemon.close()
     assert ids[0] == ids[1] == ids[2]
     assert zs[0] != zs[1]
+
+
+# -- forged and wrong results ------------------------------------------------------------------
+
+
+def _trivial(block: Any, value: int) -> Any:
+    """The block as the trivial ciphertext [value·L, 0, …, 0]: Dec = value under *any* key."""
+    from protocol.wire import context_for
+
+    ctx = context_for(block.param_set)
+    n, q, L = ctx.params.n, ctx.params.q, ctx.params.L
+    width = block.width
+    shape = tuple(block.shape)
+    count = int(np.prod(shape)) if shape else 1
+    entries = bytearray()
+    for _ in range(count):
+        entries += ((value * L) % q).to_bytes(width, "little") + bytes(width * n)
+    return block.model_copy(update={"data": bytes(entries)})
+
+
+class TamperingEdge(AnsweringEdge):
+    """Answers every step; ``tamper`` rewrites the honest result; ``signer`` signs it."""
+
+    def __init__(self, session: zenoh.Session, fleet: str) -> None:
+        self.tamper: Any = None
+        self.signer: EdgeSigner | None = SIGNER
+        self.sent: list[int] = []
+        super().__init__(session, fleet)
+
+    def _on_step(self, sample: zenoh.Sample) -> None:
+        from edge_server.daemon import compute_result
+        from protocol.messages import StepRequest
+
+        req = decode(sample.payload.to_bytes(), StepRequest)
+        self.steps += 1
+        keys, ps = self.keys[req.key_set_id]
+        result = compute_result(req, keys, ps, "fake")  # type: ignore[arg-type]
+        if self.tamper is not None:
+            result = self.tamper(result)
+        key = K.result_key(self.fleet, req.agent_id)
+        if self.signer is None:
+            session_put = self.session.put
+            session_put(key, encode(result))
+        else:
+            signed_put(self.session, key, result, req.key_set_id, self.signer)
+        self.sent.append(req.seq)
+
+
+def _forge_u(result: StepResult) -> StepResult:
+    """Every gradient replaced by a trivial Enc(10^9): a large command of the forger's choice."""
+    edges = tuple(
+        e.model_copy(update={"gradient": _trivial(e.gradient, 10**9)}) for e in result.edges
+    )
+    return result.model_copy(update={"edges": edges})
+
+
+def _forge_xi(result: StepResult) -> StepResult:
+    """xi_next replaced by a trivial Enc(ξ) with μ̂ = s1·s2·ξ = 1000 (the review's attack)."""
+    from protocol.control.encoding import Encoding
+
+    enc = Encoding()
+    xi = round(1000 / (enc.s1 * enc.s2))
+    edges = tuple(
+        e if e.xi_next is None else e.model_copy(update={"xi_next": _trivial(e.xi_next, xi)})
+        for e in result.edges
+    )
+    return result.model_copy(update={"edges": edges})
+
+
+@pytest.fixture
+def tampering(session: zenoh.Session, request: pytest.FixtureRequest) -> Iterator[Any]:
+    """(edge, daemon) for agent 0 of a fresh fleet, registered, on a 2 s deadline."""
+    fleet = f"tamper-{request.node.name}".replace("[", "-").replace("]", "")[:60]
+    edge = TamperingEdge(session, fleet)
+    cfg = AgentConfig(trusted_edge_keys=TRUST, agent_id=0, fleet=fleet, deadline_ms=2000.0)
+    daemon = AgentDaemon(session, cfg)
+    try:
+        daemon.register(timeout_s=10)
+        yield edge, daemon
+    finally:
+        daemon.close()
+        edge.close()
+
+
+def _step_once(daemon: AgentDaemon, t: int) -> Any:
+    m = make_world(daemon.scenario).measure()[0]
+    return daemon.step(t, m, time.perf_counter())
+
+
+@pytest.mark.parametrize("forge", [_forge_u, _forge_xi], ids=["u", "xi_next"])
+def test_a_wrong_result_signed_by_the_edge_is_never_applied(tampering: Any, forge: Any) -> None:
+    edge, daemon = tampering
+    ok = _step_once(daemon, 0)
+    assert ok.status == "ok" and not ok.missed
+    mu_before, u_before = daemon.agent.mu_hat(), ok.u.copy()
+    edge.tamper = forge
+    bad = _step_once(daemon, 1)
+    # Rejected: the --on-deadline policy (hold: the last command again), μ̂ unchanged.
+    assert daemon.metrics.rejected_results == 1
+    assert bad.u.tolist() == u_before.tolist()
+    assert daemon.agent.mu_hat() == mu_before
+    assert daemon.metrics.steps == 1
+    # One bad result never disables the agent: the next honest step is applied.
+    edge.tamper = None
+    again = _step_once(daemon, 2)
+    assert again.status == "ok" and not again.missed
+    assert daemon.metrics.steps == 2 and daemon.metrics.rejected_results == 1
+    assert daemon.summary()["rejected_results"] == 1
+
+
+def test_without_verify_range_checks_still_reject_a_forged_xi(tampering: Any) -> None:
+    edge, daemon = tampering
+    daemon.agent.verify = False
+    assert _step_once(daemon, 0).status == "ok"
+    edge.tamper = _forge_xi
+    mu_before = daemon.agent.mu_hat()
+    _step_once(daemon, 1)
+    assert daemon.metrics.rejected_results == 1
+    assert daemon.agent.mu_hat() == mu_before
+    edge.tamper = None
+    assert _step_once(daemon, 2).status == "ok"
+
+
+@pytest.mark.parametrize("who", ["unsigned", "untrusted key"])
+def test_replies_not_signed_by_a_trusted_edge_are_dropped(tampering: Any, who: str) -> None:
+    edge, daemon = tampering
+    edge.tamper = _forge_u
+    edge.signer = None if who == "unsigned" else EdgeSigner.generate()
+    out = _step_once(daemon, 0)
+    assert out.missed and daemon.metrics.missed_deadlines == 1
+    assert daemon.metrics.rejected_results == 0  # never decrypted: dropped unread
+    assert daemon.edge.box.unauthenticated >= 1
+    assert out.u.tolist() == [0.0, 0.0]
+    assert daemon.summary()["unauthenticated_replies"] >= 1
+
+
+def test_a_recorded_signed_result_replayed_for_a_later_seq_is_dropped(
+    tampering: Any,
+) -> None:
+    edge, daemon = tampering
+    recorded: list[tuple[StepResult, bytes]] = []
+
+    def record(result: StepResult) -> StepResult:
+        data = encode(result)
+        fleet = daemon.config.fleet
+        att = SIGNER.attachment(fleet, "result", 0, daemon.key_set_id, result.seq, data)
+        recorded.append((result, att))
+        return result
+
+    edge.tamper = record
+    assert _step_once(daemon, 0).status == "ok"
+    old, att = recorded[-1]
+
+    class Replayer(TamperingEdge):
+        pass
+
+    # The attacker answers the next request with the recorded result and signature, its seq
+    # rewritten to the one the agent now waits for.
+    def replay(result: StepResult) -> StepResult:
+        forged = old.model_copy(update={"seq": result.seq})
+        daemon.session.put(K.result_key(daemon.config.fleet, 0), encode(forged), attachment=att)
+        return result
+
+    edge.tamper = replay
+    edge.signer = None  # the honest answer goes out unsigned, so only the replay could count
+    out = _step_once(daemon, 1)
+    assert out.missed and daemon.metrics.rejected_results == 0
+    assert daemon.edge.box.unauthenticated >= 2  # the replay and the unsigned honest copy
+
+
+def test_an_agent_without_a_trusted_edge_key_refuses_to_start(session: zenoh.Session) -> None:
+    from agent_client.trust import TrustFileError
+
+    with pytest.raises(TrustFileError, match="no trusted edge key"):
+        AgentDaemon(session, AgentConfig(agent_id=0, fleet="untrusting"))

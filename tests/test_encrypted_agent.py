@@ -28,7 +28,7 @@ from sim.runner import run
 def paper_run():
     """The paper's scenario, encrypted (`paper` preset, evolve), kinematic world."""
     sc = paper_scenario()
-    ctrl = EncryptedController(sc, "paper", "evolve", seed=11)
+    ctrl = EncryptedController(sc, "paper", "evolve", key_seed=11)
     return run(sc, ctrl, "kinematic", 0), ctrl
 
 
@@ -63,7 +63,7 @@ def _drift_speeds(graph: str, mu: float, steps: int) -> dict[bool, float]:
     speeds = {}
     for estimator in (True, False):
         sc = build_scenario(graph, [f"1-2={mu}"], steps=steps, estimator=estimator)
-        ctrl = EncryptedController(sc, "paper", "refresh", seed=3)
+        ctrl = EncryptedController(sc, "paper", "refresh", key_seed=3)
         speeds[estimator] = run(sc, ctrl, "kinematic", 0, compare_with_plain=False).summary[
             "centroid_speed_final"
         ]
@@ -94,7 +94,7 @@ def test_estimator_stops_the_drift_encrypted_more(graph: str, mu: float, steps: 
 @pytest.mark.slow
 def test_paper_scenario_pymunk_world() -> None:
     sc = paper_scenario()
-    res = run(sc, EncryptedController(sc, "paper", "evolve", seed=2), "pymunk", 0)
+    res = run(sc, EncryptedController(sc, "paper", "evolve", key_seed=2), "pymunk", 0)
     s = res.summary
     assert s["mu_hat_max_abs_diff_vs_plain"] <= 2e-3
     assert s["mu_hat_final"]["1-2"] == pytest.approx(0.1, abs=2e-3)
@@ -105,14 +105,14 @@ def test_refresh_and_evolve_agree() -> None:
     sc = paper_scenario(steps=60)
     a = run(
         sc,
-        EncryptedController(sc, "paper", "evolve", seed=4),
+        EncryptedController(sc, "paper", "evolve", key_seed=4),
         "kinematic",
         0,
         compare_with_plain=False,
     )
     b = run(
         sc,
-        EncryptedController(sc, "paper", "refresh", seed=4),
+        EncryptedController(sc, "paper", "refresh", key_seed=4),
         "kinematic",
         0,
         compare_with_plain=False,
@@ -123,7 +123,7 @@ def test_refresh_and_evolve_agree() -> None:
 
 def test_fast_preset_runs_the_same_law() -> None:
     sc = paper_scenario(steps=80)
-    res = run(sc, EncryptedController(sc, "fast@N64", "evolve", seed=5), "kinematic", 0)
+    res = run(sc, EncryptedController(sc, "fast@N64", "evolve", key_seed=5), "kinematic", 0)
     assert res.summary["mu_hat_max_abs_diff_vs_plain"] <= 2e-3
     assert res.summary["decrypt_errors"] == 0
 
@@ -144,7 +144,7 @@ def test_agent_never_prints_its_key() -> None:
 def test_security_note_is_logged(caplog: pytest.LogCaptureFixture) -> None:
     sc = paper_scenario(steps=1)
     with caplog.at_level(logging.WARNING, logger="heform.agent"):
-        EncryptedController(sc, "paper", seed=1)
+        EncryptedController(sc, "paper", key_seed=1)
     assert "DEMONSTRATION PARAMETERS" in caplog.text
 
 
@@ -211,7 +211,7 @@ def test_evolve_noise_grows_and_warns_before_failure(caplog: pytest.LogCaptureFi
 def test_gains_that_overflow_are_refused_before_the_run() -> None:
     sc = paper_scenario().with_changes(gains=ControlGains(kappa=1.0, ts=0.1))
     with pytest.raises(PlaintextOverflowError):
-        EncryptedController(sc, "paper", encoding=Encoding(s2=1e-10), seed=1)
+        EncryptedController(sc, "paper", encoding=Encoding(s2=1e-10), key_seed=1)
 
 
 def test_noise_watch_rate_is_the_worst_ratio_of_its_record() -> None:

@@ -99,8 +99,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="keep the key seed in PATH (created 0600; refused if group/others can access it)",
     )  # fmt: skip
     parser.add_argument(
-        "--seed", type=int, default=None, metavar="S",
-        help="derive keys from a seed (reproducible, as heform simulate --seed; tests only)",
+        "--seed", type=int, default=0, metavar="S",
+        help="world seed: picks the rigid:N graph, as heform sim --seed (default 0; never keys)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--insecure-key-seed", type=int, default=None, metavar="S",
+        help="INSECURE: derive the keys from this public seed (as heform simulate"
+        " --insecure-key-seed); anyone who knows S decrypts everything; tests only",
+    )  # fmt: skip
+    parser.add_argument(
+        "--trust", type=Path, default=None, metavar="FILE",
+        help="act only on replies signed by an edge key listed in FILE (ed25519:<hex> lines;"
+        " heform up writes one, heform edge --signing-key PATH writes PATH.pub); required",
+    )  # fmt: skip
+    parser.add_argument(
+        "--insecure-accept-unsigned", action="store_true",
+        help="INSECURE: act on unsigned replies (anyone on the bus can steer the robot)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--no-verify", action="store_true",
+        help="skip the plaintext check of each result against the integers the agent expects"
+        " (range and noise checks stay; see docs/reliability.md)",
     )  # fmt: skip
     parser.add_argument(
         "--register-timeout", type=float, default=30.0, metavar="S",
@@ -167,7 +186,11 @@ def run(args: argparse.Namespace) -> int:
             lockstep=args.lockstep,
             ts=args.ts,
             seed=args.seed,
+            insecure_key_seed=args.insecure_key_seed,
             key_file=args.key_file,
+            trust_file=args.trust,
+            insecure_accept_unsigned=args.insecure_accept_unsigned,
+            verify=not args.no_verify,
             register_timeout_s=args.register_timeout,
             pool_capacity=args.pool_capacity,
             warm_up_rounds=args.warm_up,
@@ -194,7 +217,7 @@ def run(args: argparse.Namespace) -> int:
     ):
         try:
             daemon = AgentDaemon(session, config, stop=stop, rerun=sink)
-        except (KeyFileError, CryptoError, ValueError) as exc:
+        except (KeyFileError, CryptoError, ValueError) as exc:  # TrustFileError included
             print(f"heform agent: error: {exc}", file=sys.stderr)
             return EXIT_CONFIG
         log.warning("parameter set %s: %s", daemon.params.name, daemon.params.security_note)

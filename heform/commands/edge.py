@@ -55,6 +55,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--metrics-out", type=Path, default=None, metavar="FILE",
         help="write the edge's metrics JSON here on exit",
     )  # fmt: skip
+    parser.add_argument(
+        "--signing-key", type=Path, default=None, metavar="PATH",
+        help="Ed25519 key that signs every reply (PKCS#8 PEM, 0600; made with PATH.pub if"
+        " missing). Default: a fresh key for this run, its public half logged",
+    )  # fmt: skip
     parser.add_argument("--log-level", default="INFO", metavar="LEVEL", help="default INFO")
     add_zenoh_arguments(parser)
 
@@ -63,8 +68,10 @@ def run(args: argparse.Namespace) -> int:
     """Open a client session, serve until SIGINT/SIGTERM, drain and exit 0."""
     from edge_server.daemon import EdgeConfig, run_edge
     from edge_server.limits import EDGE_ZENOH_DEFAULTS, cap_malloc_arenas
+    from edge_server.signing import load_or_create_signing_key
     from heform.supervisor import install_stop_handlers, setup_logging
     from heform.zenoh_config import ZenohConfigError, ZenohOptions, open_session
+    from protocol.auth import AuthError, EdgeSigner, format_public_key
     from protocol.wire import ProtocolError
 
     setup_logging(args.log_level, f"edge[{args.edge_id}]")
@@ -89,7 +96,18 @@ def run(args: argparse.Namespace) -> int:
         pool=args.pool,
         status_period_s=args.status_period,
         metrics_out=args.metrics_out,
+        signing_key=args.signing_key,
     )
+    try:
+        signer = (
+            EdgeSigner.generate()
+            if args.signing_key is None
+            else load_or_create_signing_key(args.signing_key)
+        )
+    except AuthError as exc:
+        print(f"heform edge: error: {exc}", file=sys.stderr)
+        return 2
+    log.info("reply-signing key: %s", format_public_key(signer.public_key))
     try:
         cap_malloc_arenas()  # before zenoh's threads exist (edge_server/limits.py)
         options = ZenohOptions.from_args(args)
@@ -99,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
         return 1
     with session:
         try:
-            run_edge(session, config, stop)
+            run_edge(session, config, stop, signer=signer)
         except (ProtocolError, ValueError) as exc:
             print(f"heform edge: error: {exc}", file=sys.stderr)
             return 2

@@ -54,7 +54,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--world", choices=("kinematic", "pymunk"), default="kinematic",
         help="kinematic single integrators or pymunk discs with LIDAR (default kinematic)",
     )  # fmt: skip
-    parser.add_argument("--seed", type=int, default=0, metavar="S", help="seed (default 0)")
+    parser.add_argument(
+        "--seed", type=int, default=0, metavar="S",
+        help="world seed: headings, noise, the rigid:N graph (default 0; never the keys)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--insecure-key-seed", type=int, default=None, metavar="S",
+        help="INSECURE: keys from this public seed instead of the OS (tests only)",
+    )  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -69,7 +76,9 @@ def _encrypted_controller(scenario: Any, args: argparse.Namespace) -> Any:
             "the encrypted controller is not yet available (module agent_client.encrypted is"
             " missing); run with --controller plain"
         ) from None
-    return module.EncryptedController(scenario, preset=args.preset, mode=args.mode, seed=args.seed)
+    return module.EncryptedController(
+        scenario, preset=args.preset, mode=args.mode, key_seed=args.insecure_key_seed
+    )
 
 
 def _json_summary(summary: dict[str, Any], args: argparse.Namespace) -> dict[str, Any]:
@@ -78,6 +87,7 @@ def _json_summary(summary: dict[str, Any], args: argparse.Namespace) -> dict[str
     if args.controller == "encrypted":
         out["preset"] = args.preset
         out["mode"] = args.mode
+        out["insecure_key_seed"] = args.insecure_key_seed
     return out
 
 

@@ -46,6 +46,10 @@ SIM_STATE_KEYS: Final[tuple[str, ...]] = (
 )  # fmt: skip
 # Lines of a failed child's log shown on stderr.
 LOG_TAIL_LINES: Final[int] = 30
+INSECURE_KEYS_WARNING: Final[str] = (
+    "WARNING: INSECURE KEYS: every agent's keys come from the public seed"
+    " --insecure-key-seed {seed}; anyone who knows it decrypts the whole run"
+)
 
 log = logging.getLogger("heform.up")
 
@@ -97,11 +101,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     parser.add_argument(
         "--seed", type=int, default=0, metavar="S",
-        help="world seed; agents' keys are derived from it too unless --fresh-keys (default 0)",
+        help="world seed: initial headings, LIDAR noise, the rigid:N graph (default 0; never"
+        " the keys, which come from the OS)",
     )  # fmt: skip
     parser.add_argument(
-        "--fresh-keys", action="store_true", help="agents draw their keys from the OS instead"
-    )
+        "--insecure-key-seed", type=int, default=None, metavar="S",
+        help="INSECURE: derive every agent's keys from this public seed (anyone who knows it"
+        " decrypts everything); recorded in the JSON, warned on every run; tests only",
+    )  # fmt: skip
     parser.add_argument(
         "--run-dir", type=Path, default=None, metavar="DIR",
         help="keep logs, metrics and the world's state here (default: a temporary directory)",
@@ -225,6 +232,9 @@ def _print_table(out: dict[str, Any]) -> None:
         f" missed deadlines {out['missed_deadlines']}, decrypt errors {out['decrypt_errors']},"
         f" |mu_hat - shadow| max {_fmt(out['mu_hat_max_abs_diff_vs_plain'], '.2e')}"
     )
+    print(f"  security: preset {out['preset']}: {out['security_note']}")
+    if out.get("insecure_key_seed") is not None:
+        print("  " + INSECURE_KEYS_WARNING.format(seed=out["insecure_key_seed"]))
 
 
 def _fmt(x: float | None, spec: str = ".2f") -> str:
@@ -355,6 +365,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"heform up: error: {exc}", file=sys.stderr)
         return EXIT_CONFIG
     n = scenario.graph.n_agents
+    if args.insecure_key_seed is not None:
+        print(INSECURE_KEYS_WARNING.format(seed=args.insecure_key_seed), file=sys.stderr)
     n_agents = n if args.agents is None else args.agents
     if n_agents != n:
         print(
@@ -398,6 +410,11 @@ def run(args: argparse.Namespace) -> int:
     files = RunFiles(
         host, port, endpoint, run_dir, keep_dir, state_path, edge_metrics, agent_metrics
     )
+    try:
+        _make_trust(files)
+    except (OSError, ValueError) as exc:
+        print(f"heform up: error: the edge's signing key: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
 
     def child(name: str, argv: list[str], **kw: Any) -> ChildSpec:
         log_path = run_dir / f"{name}.log"
@@ -426,7 +443,7 @@ def run(args: argparse.Namespace) -> int:
             edge_argv = [
                 *py, "edge", *connect, *fleet, *level,
                 "--workers", str(args.workers), "--pool", args.pool,
-                "--metrics-out", str(edge_metrics),
+                "--metrics-out", str(edge_metrics), "--signing-key", str(files.signing_key),
             ]  # fmt: skip
             sup.start(
                 child(
@@ -445,9 +462,11 @@ def run(args: argparse.Namespace) -> int:
                     *py, "agent", "--id", str(i), *common, *level, *rerun_flags,
                     "--preset", args.preset, "--mode", args.mode,
                     "--on-deadline", args.on_deadline, "--metrics-out", str(agent_metrics[i]),
+                    "--trust", str(files.trust_file),
                 ]  # fmt: skip
-                if not args.fresh_keys:
-                    argv += ["--seed", str(args.seed)]
+                argv += ["--seed", str(args.seed)]  # the graph of rigid:N; keys: the OS
+                if args.insecure_key_seed is not None:
+                    argv += ["--insecure-key-seed", str(args.insecure_key_seed)]
                 if args.lockstep:
                     argv.append("--lockstep")
                 if args.deadline_ms is not None:
@@ -522,6 +541,26 @@ class RunFiles:
     agent_metrics: list[Path]
     logs: dict[str, Path] = field(default_factory=dict)
 
+    @property
+    def signing_key(self) -> Path:
+        """The edge's reply-signing key (secret, 0600)."""
+        return self.run_dir / "edge-signing.key"
+
+    @property
+    def trust_file(self) -> Path:
+        """The agents' trust file: the edge's public key."""
+        return self.run_dir / "trusted-edges.txt"
+
+
+def _make_trust(files: RunFiles) -> None:
+    """The edge's signing key (kept if the run dir has one) and the agents' trust file."""
+    from agent_client.trust import write_trust_file
+    from edge_server.signing import load_or_create_signing_key
+    from protocol.auth import format_public_key
+
+    signer = load_or_create_signing_key(files.signing_key)
+    write_trust_file(files.trust_file, [format_public_key(signer.public_key)])
+
 
 def _finish(
     args: argparse.Namespace,
@@ -533,6 +572,7 @@ def _finish(
 ) -> int:
     """Check how the run ended, aggregate and print its metrics; the exit code."""
     from heform.supervisor import port_accepting, read_json
+    from protocol.crypto.params import get_preset
 
     status, codes, failed, wall = outcome
     host, port, endpoint, run_dir = files.host, files.port, files.endpoint, files.run_dir
@@ -553,10 +593,16 @@ def _finish(
     state = read_json(files.state_path)
     agents = [read_json(p) for p in files.agent_metrics]
     out = aggregate(state, agents, scenario.graph.edge_labels)
+    params = get_preset(args.preset)
     out.update(
         {
             "graph": scenario.graph.name,
             "preset": args.preset,
+            "security_bits": round(params.security.bits, 1),
+            "security_bits_he_standard_model": round(params.security.bits_he_standard, 1),
+            "demonstration": params.demonstration or params.security.bits < 64,
+            "security_note": params.security_note,
+            "insecure_key_seed": args.insecure_key_seed,
             "mode": args.mode,
             "world": args.world,
             "lockstep": args.lockstep,

@@ -71,7 +71,7 @@ def _run_world(world: str, cfg: ConvergenceConfig) -> WorldRun:
 
     scenario = paper_scenario(seed=cfg.seed, steps=cfg.steps)
     plain = run(scenario, "plain", world, cfg.seed)  # type: ignore[arg-type]
-    ctrl = EncryptedController(scenario, preset=cfg.preset, seed=cfg.seed)
+    ctrl = EncryptedController(scenario, preset=cfg.preset)  # keys: the OS; results: exact
     enc = run(scenario, ctrl, world, cfg.seed, compare_with_plain=False)  # type: ignore[arg-type]
     t = np.arange(cfg.steps + 1) * scenario.gains.ts
     labels = scenario.graph.edge_labels
