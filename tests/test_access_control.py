@@ -27,10 +27,13 @@ from live_fleet import assert_converged, fleet_dir, wait_until  # noqa: E402
 
 from agent_client.daemon import eval_keys_to_wire, inputs_to_wire  # noqa: E402
 from agent_client.encrypted import EncryptedAgent  # noqa: E402
+from agent_client.trust import write_trust_file  # noqa: E402
+from edge_server.signing import create_signing_key  # noqa: E402
 from heform.supervisor import free_port, port_accepting  # noqa: E402
 from heform.zenoh_config import ZenohConfigError, ZenohOptions, open_session  # noqa: E402
 from protocol import keys as K  # noqa: E402
 from protocol import sim_messages as S  # noqa: E402
+from protocol.auth import format_public_key  # noqa: E402
 from protocol.codec import decode, encode  # noqa: E402
 from protocol.control.scenario import paper_scenario  # noqa: E402
 from protocol.crypto.params import get_preset  # noqa: E402
@@ -118,6 +121,9 @@ def test_acl_confines_each_agent_and_refuses_strangers(
     endpoint = f"tls/localhost:{port}"  # the router's certificate names localhost
     run_dir = tmp_path / "run"
     run_dir.mkdir()
+    # The edge signs its replies; the agents trust its key (docs/reliability.md).
+    signing_key, trust = run_dir / "edge-signing.key", run_dir / "trusted-edges.txt"
+    write_trust_file(trust, [format_public_key(create_signing_key(signing_key).public_key)])
     with fleet_dir(run_dir) as f:
         router = f.spawn("router", ["router", "--zenoh-config", "router.json5", "--listen",
                                     f"tls/127.0.0.1:{port}"], cwd=tls_dir)  # fmt: skip
@@ -144,18 +150,20 @@ def test_acl_confines_each_agent_and_refuses_strangers(
                 for ch in ("register_ack", "result", "error"):
                     subs.append(s.declare_subscriber(K.agent_key(FLEET, i, ch), own[i]))
             spy_edge = Tap()  # the edge's credentials see every step that reaches the edge
-            subs.append(connect("edge").declare_subscriber(K.step_pattern(FLEET), spy_edge))
+            subs.append(connect("edge-1").declare_subscriber(K.step_pattern(FLEET), spy_edge))
 
             def run(name: str, config: str, *argv: str) -> Any:
                 return f.spawn(name, [argv[0], "--zenoh-config", f"{config}.json5", "--connect",
                                       endpoint, *argv[1:]], cwd=tls_dir)  # fmt: skip
 
-            edge = run("edge-1", "edge", "edge", "--metrics-out", str(f.dir / "edge-1.json"))
+            edge = run("edge-1", "edge-1", "edge", "--edge-id", "edge-1", "--signing-key",
+                       str(signing_key), "--metrics-out", str(f.dir / "edge-1.json"))  # fmt: skip
             wait_until(lambda: edge_seen.is_set() or not edge.alive(), 60, "edge token")
             assert edge.alive(), edge.tail()
             agents = [
                 run(f"agent{i}", f"agent{i}", "agent", "--id", str(i), "--lockstep", "--seed",
-                    "0", "--rerun", "off", "--metrics-out", str(f.agent_metrics_path(i)))
+                    "0", "--rerun", "off", "--trust", str(trust), "--metrics-out",
+                    str(f.agent_metrics_path(i)))
                 for i in range(3)
             ]  # fmt: skip
             wait_until(
@@ -271,3 +279,220 @@ def test_acl_confines_each_agent_and_refuses_strangers(
     assert not out["agents"][0]["edge_errors"] and not out["agents"][1]["edge_errors"]
     assert out["missed_deadlines"] == 0
     assert_converged(out)
+
+
+# -- per-replica edge credentials and the sim's credential ----------------------------------------
+
+OBSERVER_RULES: Final[str] = """
+      // ---- TEST ONLY (added by tests/test_access_control.py): sees whatever crosses the router
+      { id: "test-observer-subscribe", permission: "allow", flows: ["ingress"],
+        messages: ["declare_subscriber"], key_exprs: ["heform/**", "heform-sim/**"] },
+      { id: "test-observer-receive", permission: "allow", flows: ["egress"], messages: ["put"],
+        key_exprs: ["heform/**", "heform-sim/**"] },
+    ],
+    subjects: [
+      { id: "observer", cert_common_names: ["observer"], usernames: ["observer"] },"""
+OBSERVER_POLICY: Final[str] = """
+      { id: "test-observer", rules: ["test-observer-subscribe", "test-observer-receive"],
+        subjects: ["observer"] },
+    ],
+  },
+}"""
+# Long enough that a forwarded forbidden message could not hide between the allowed ones.
+ALLOWED_ARRIVALS: Final[int] = 15
+CAMPAIGN_S: Final[float] = 60.0
+
+
+@pytest.fixture
+def observed_tls_dir(tmp_path: Path) -> Path:
+    """deploy/tls-acl with fresh certificates plus a test-only ``observer`` credential that may
+    receive everything on heform/** and heform-sim/** (the shipped rules are left as they are)."""
+    d = tmp_path / "tls-acl"
+    shutil.copytree(TLS_ACL, d, ignore=shutil.ignore_patterns("certs"))
+    r = subprocess.run(["bash", str(d / "make-certs.sh"), str(d / "certs"), "observer"],
+                       capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    router = (d / "router.json5").read_text()
+    rules_end = "\n    ],\n    subjects: ["
+    policies_end = "\n    ],\n  },\n}"
+    assert router.count(rules_end) == 1 and router.rstrip().endswith(policies_end)
+    router = router.replace(rules_end, OBSERVER_RULES)
+    router = router.rstrip()[: -len(policies_end)] + OBSERVER_POLICY + "\n"
+    (d / "router.json5").write_text(router)
+    with open(d / "credentials.txt", "a") as fh:
+        fh.write("observer:example-observer-password\n")
+    _variant(d, "observer", "agent0", lambda t: t.replace("agent0", "observer"))
+    return d
+
+
+@contextmanager
+def _acl_router(tls: Path, tmp_path: Path) -> Iterator[Callable[..., zenoh.Session]]:
+    """The example's router on a free port; ``connect(name)`` opens a session as ``name``."""
+    port = free_port()
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    with fleet_dir(run_dir) as f:
+        router = f.spawn("router", ["router", "--zenoh-config", "router.json5", "--listen",
+                                    f"tls/127.0.0.1:{port}"], cwd=tls)  # fmt: skip
+        wait_until(lambda: port_accepting("127.0.0.1", port) or not router.alive(), 30, "router")
+        assert router.alive(), router.tail()
+        with _sessions(f"tls/localhost:{port}", tls) as connect:
+            yield connect
+
+
+class Seen:
+    """Samples (key, payload) or liveliness tokens a session received, with a condition."""
+
+    def __init__(self) -> None:
+        self.got: list[tuple[str, bytes]] = []
+        self.tokens: set[str] = set()
+        self.cond = threading.Condition()
+
+    def sample(self, sample: zenoh.Sample) -> None:
+        with self.cond:
+            self.got.append((str(sample.key_expr), sample.payload.to_bytes()))
+            self.cond.notify_all()
+
+    def token(self, sample: zenoh.Sample) -> None:
+        with self.cond:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.tokens.add(str(sample.key_expr))
+            self.cond.notify_all()
+
+    def count(self, key: str, prefix: bytes) -> int:
+        """How many samples on ``key`` whose payload starts with ``prefix`` (lock held)."""
+        return sum(1 for k, p in self.got if k == key and p.startswith(prefix))
+
+    def wait_for(self, cond: Callable[[], bool], timeout_s: float) -> bool:
+        with self.cond:
+            return self.cond.wait_for(cond, timeout_s)
+
+
+def _campaign(
+    session: zenoh.Session,
+    forbidden: list[str],
+    allowed: list[str],
+    observer: Seen,
+) -> tuple[dict[str, int], dict[str, int]]:
+    """Put on every forbidden key, then on every allowed key, in rounds from one session,
+    until the observer has received each allowed key ALLOWED_ARRIVALS times (bounded wait on
+    that condition). How many of each arrived: (forbidden, allowed)."""
+    deadline = time.monotonic() + CAMPAIGN_S
+
+    def enough() -> bool:
+        return all(observer.count(k, b"allowed") >= ALLOWED_ARRIVALS for k in allowed)
+
+    n = 0
+    while not observer.wait_for(enough, 0.02):
+        assert time.monotonic() < deadline, "the allowed puts did not arrive"
+        for k in forbidden:
+            session.put(k, b"forbidden %d" % n)
+        for k in allowed:
+            session.put(k, b"allowed %d" % n)
+        n += 1
+    for k in forbidden:  # one more round after the condition: none of these arrive either
+        session.put(k, b"forbidden last")
+    for k in allowed:
+        session.put(k, b"allowed last")
+    observer.wait_for(lambda: all(observer.count(k, b"allowed last") for k in allowed), CAMPAIGN_S)
+    with observer.cond:
+        return (
+            {k: observer.count(k, b"forbidden") for k in forbidden},
+            {k: observer.count(k, b"allowed") for k in allowed},
+        )
+
+
+def _own_token_only(
+    connect: Callable[..., zenoh.Session], name: str, own: str, others: list[str]
+) -> tuple[set[str], set[str]]:
+    """``name``'s credential declares the other ids' tokens, then its own (if any); what an
+    agent's liveliness subscriber and a liveliness query see once the last one is visible."""
+    watcher = connect("agent0")  # what the agents see: they pick their edge from these tokens
+    seen = Seen()
+    sub = watcher.liveliness().declare_subscriber(K.edge_alive_pattern(FLEET), seen.token,
+                                                  history=True)  # fmt: skip
+    session = connect(name)
+    tokens = [session.liveliness().declare_token(K.edge_alive_key(FLEET, e)) for e in others]
+    if own:
+        tokens.append(session.liveliness().declare_token(K.edge_alive_key(FLEET, own)))
+        own_key = K.edge_alive_key(FLEET, own)
+        assert seen.wait_for(lambda: own_key in seen.tokens, CAMPAIGN_S), seen.tokens
+    queried = {
+        str(r.ok.key_expr)
+        for r in watcher.liveliness().get(K.edge_alive_pattern(FLEET), timeout=10)
+        if r.ok is not None
+    }
+    with seen.cond:
+        subscribed = set(seen.tokens)
+    for t in tokens:
+        t.undeclare()
+    sub.undeclare()
+    return subscribed, queried
+
+
+@needs_openssl
+def test_each_edge_replica_may_declare_only_its_own_token_and_status(
+    observed_tls_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    tls = observed_tls_dir
+    monkeypatch.chdir(tls)
+    alive = {e: K.edge_alive_key(FLEET, e) for e in ("edge-1", "edge-2", "edge-9")}
+    with _acl_router(tls, tmp_path) as connect:
+        # edge-1's credential: edge-2's token (a live replica's) and edge-9's (none), then its own.
+        sub_1, query_1 = _own_token_only(connect, "edge-1", "edge-1", ["edge-2", "edge-9"])
+        # The same observer does see edge-2's token from edge-2's own credential.
+        sub_2, query_2 = _own_token_only(connect, "edge-2", "edge-2", ["edge-1"])
+        observer = Seen()
+        connect("observer").declare_subscriber(f"{K.PREFIX}/**", observer.sample)
+        edge_1 = connect("edge-1")
+        forbidden, allowed = _campaign(
+            edge_1,
+            [K.edge_status_key(FLEET, "edge-2")],
+            # It may still reply to any agent (a replica serves whichever agents it is given).
+            [K.edge_status_key(FLEET, "edge-1"), K.result_key(FLEET, 1), K.error_key(FLEET, 2)],
+            observer,
+        )
+    print(
+        f"[reliability] ACL replicas: edge-1's credential: tokens seen {sorted(sub_1)} (queried"
+        f" {sorted(query_1)}); edge-2's: {sorted(sub_2)}; edge-1 putting edge-2's status:"
+        f" {forbidden}, allowed arrivals {allowed}"
+    )
+    assert sub_1 == query_1 == {alive["edge-1"]}
+    assert sub_2 == query_2 == {alive["edge-2"]}
+    assert set(forbidden.values()) == {0}
+    assert min(allowed.values()) >= ALLOWED_ARRIVALS
+
+
+@needs_openssl
+def test_the_sim_may_publish_only_its_robots_measurements_and_status(
+    observed_tls_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    tls = observed_tls_dir
+    monkeypatch.chdir(tls)
+    with _acl_router(tls, tmp_path) as connect:
+        sub, query = _own_token_only(connect, "sim", "", ["edge-1", "edge-2"])
+        observer = Seen()
+        obs = connect("observer")
+        obs.declare_subscriber(f"{K.PREFIX}/**", observer.sample)
+        obs.declare_subscriber(f"{S.SIM_PREFIX}/**", observer.sample)
+        forbidden, allowed = _campaign(
+            connect("sim"),
+            [
+                S.command_key(FLEET, 0),  # drive a robot as if it were its agent
+                S.measurement_key(FLEET, 3),  # a robot outside the fleet
+                K.result_key(FLEET, 1),  # a forged result
+                K.step_key(FLEET, 1),  # a step in agent 1's name
+                K.register_key(FLEET, 1),
+                K.register_ack_key(FLEET, 1),
+                K.edge_status_key(FLEET, "edge-1"),
+            ],
+            [*(S.measurement_key(FLEET, i) for i in range(3)), S.status_key(FLEET)],
+            observer,
+        )
+    print(
+        f"[reliability] ACL sim: edge tokens seen {sorted(sub | query)}; forbidden puts"
+        f" arriving {forbidden}; allowed arrivals {allowed}"
+    )
+    assert sub == query == set()
+    assert set(forbidden.values()) == {0}
+    assert min(allowed.values()) >= ALLOWED_ARRIVALS

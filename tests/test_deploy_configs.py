@@ -31,7 +31,7 @@ def test_there_are_configs() -> None:
     names = {p.relative_to(DEPLOY).as_posix() for p in CONFIGS}
     assert {"loopback.json5", "multi-host.json5", "tls-acl/router.json5"} <= names
     assert {f"tls-acl/agent{i}.json5" for i in range(3)} <= names
-    assert {"tls-acl/edge.json5", "tls-acl/sim.json5"} <= names
+    assert {"tls-acl/edge-1.json5", "tls-acl/edge-2.json5", "tls-acl/sim.json5"} <= names
 
 
 @pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.relative_to(DEPLOY).as_posix())
@@ -56,7 +56,7 @@ def tls_dir(tmp_path: Path) -> Path:
 @needs_openssl
 def test_make_certs_script(tls_dir: Path) -> None:
     certs = tls_dir / "certs"
-    for name in ("router", "edge", "sim", "agent0", "agent1", "agent2"):
+    for name in ("router", "edge-1", "edge-2", "sim", "agent0", "agent1", "agent2"):
         assert (certs / f"{name}.pem").is_file()
         assert (certs / f"{name}-key.pem").stat().st_mode & 0o077 == 0
         argv = ["openssl", "verify", "-CAfile", str(certs / "ca.pem"), str(certs / f"{name}.pem")]
@@ -88,7 +88,7 @@ def test_tls_acl_router_starts_and_enforces_the_acl(
         wait_for(lambda: port_accepting("127.0.0.1", port), 30, "tls router",
                  alive=lambda: router.poll() is None)  # fmt: skip
         monkeypatch.chdir(tls_dir)  # the example's certificate paths are relative to its directory
-        edge, agent0, agent1 = connect("edge"), connect("agent0"), connect("agent1")
+        edge, agent0, agent1 = connect("edge-1"), connect("agent0"), connect("agent1")
         got: dict[str, list[bytes]] = {"edge": [], "agent1": [], "agent0": [], "spy": []}
         cond = threading.Condition()
 

@@ -1,16 +1,17 @@
 #!/usr/bin/env bash
 # Make TEST certificates for the TLS + user/password + ACL example (never use them for real).
 #
-#   deploy/tls-acl/make-certs.sh [OUT_DIR]      (default: deploy/tls-acl/certs)
+#   deploy/tls-acl/make-certs.sh [OUT_DIR [EXTRA_CLIENT...]]      (default: deploy/tls-acl/certs)
 #
 # Writes a throw-away CA (ca.pem, ca-key.pem) and, signed by it, one certificate + key per
-# process: router (server: SAN localhost, 127.0.0.1) and the clients edge, sim, agent0..agent2
+# process: router (server: SAN localhost, 127.0.0.1) and the clients edge-1, edge-2 (one per edge
+# replica), sim, agent0..agent2, plus any EXTRA_CLIENT names given after OUT_DIR
 # (CN = the name the router's ACL matches on). Keys are created 0600. Needs openssl >= 1.1.1.
 set -euo pipefail
 
 OUT="${1:-$(dirname "$0")/certs}"
 DAYS="${DAYS:-30}"
-CLIENTS=(edge sim agent0 agent1 agent2)
+CLIENTS=(edge-1 edge-2 sim agent0 agent1 agent2 "${@:2}")
 
 command -v openssl >/dev/null || { echo "make-certs.sh: openssl not found" >&2; exit 1; }
 mkdir -p "$OUT"
