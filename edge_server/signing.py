@@ -9,18 +9,21 @@ format of an agent's ``--trust`` file).
 from __future__ import annotations
 
 import os
-import re
 import stat
 from pathlib import Path
 from typing import Final
 
-import msgpack
+from protocol.auth import AuthError, EdgeSigner, format_public_key, peek_key_set_id
 
-from protocol.auth import AuthError, EdgeSigner, format_public_key
+__all__ = [
+    "SigningKeyError",
+    "create_signing_key",
+    "load_or_create_signing_key",
+    "load_signing_key",
+    "peek_key_set_id",
+    "public_key_path",
+]
 
-#: canonical messages put key_set_id within their first fields (before any ciphertext)
-_PEEK_PREFIX: Final = 512
-_KSID_RE: Final = re.compile(r"^[0-9a-f]{64}$")
 _MAX_KEY_FILE: Final = 4096
 
 
@@ -87,31 +90,3 @@ def load_or_create_signing_key(path: Path) -> EdgeSigner:
                 raise
             # another process made it between the check and the create: read theirs
     return load_signing_key(path)
-
-
-def peek_key_set_id(payload: bytes | memoryview) -> str | None:
-    """The ``key_set_id`` of an encoded register or step, without decoding it; None if unread.
-
-    An error reply names the request's key set in its signature, so the agent can tell it
-    answers its own request; a request too broken to name one gets the zero key set.
-    """
-    try:
-        up = msgpack.Unpacker(
-            raw=False,
-            max_buffer_size=_PEEK_PREFIX,
-            max_str_len=256,
-            max_bin_len=_PEEK_PREFIX,
-            max_array_len=64,
-            max_map_len=16,
-            max_ext_len=0,
-        )
-        up.feed(memoryview(payload)[:_PEEK_PREFIX])
-        for _ in range(up.read_map_header()):
-            name = up.unpack()
-            if name == "key_set_id":
-                value = up.unpack()
-                return value if isinstance(value, str) and _KSID_RE.match(value) else None
-            up.skip()
-    except Exception:  # hostile or truncated bytes: no key set named
-        return None
-    return None

@@ -34,6 +34,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Final, Literal
 
+import msgpack
 from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
@@ -49,6 +50,7 @@ __all__ = [
     "format_public_key",
     "parse_public_key",
     "parse_trust_text",
+    "peek_key_set_id",
     "reply_statement",
 ]
 
@@ -63,6 +65,8 @@ PUBLIC_KEY_PREFIX: Final = "ed25519:"
 _KEY_RE: Final = re.compile(r"^ed25519:([0-9a-f]{64})$")
 _KSID_RE: Final = re.compile(r"^[0-9a-f]{64}$")
 _NO_KEY_SET: Final = bytes(32)
+#: canonical messages put key_set_id within their first fields (before any ciphertext)
+_PEEK_PREFIX: Final = 512
 
 ReplyType = Literal["register_ack", "result", "error"]
 REPLY_TYPES: Final[frozenset[str]] = frozenset({"register_ack", "result", "error"})
@@ -244,3 +248,31 @@ class TrustedEdges:
         except (InvalidSignature, AuthError):
             return False
         return True
+
+
+def peek_key_set_id(payload: bytes | memoryview) -> str | None:
+    """The ``key_set_id`` of an encoded register or step, without decoding it; None if unread.
+
+    An error reply names the request's key set in its signature, so the agent can tell it
+    answers its own request; a request too broken to name one gets the zero key set.
+    """
+    try:
+        up = msgpack.Unpacker(
+            raw=False,
+            max_buffer_size=_PEEK_PREFIX,
+            max_str_len=256,
+            max_bin_len=_PEEK_PREFIX,
+            max_array_len=64,
+            max_map_len=16,
+            max_ext_len=0,
+        )
+        up.feed(memoryview(payload)[:_PEEK_PREFIX])
+        for _ in range(up.read_map_header()):
+            name = up.unpack()
+            if name == "key_set_id":
+                value = up.unpack()
+                return value if isinstance(value, str) and _KSID_RE.match(value) else None
+            up.skip()
+    except Exception:  # hostile or truncated bytes: no key set named
+        return None
+    return None

@@ -33,6 +33,7 @@ from heform.conformance import CASE_NAMES, CaseResult, SuiteConfig, run_suite
 from heform.supervisor import port_accepting
 from heform.zenoh_config import ZenohOptions, build_config
 from protocol import keys as K
+from protocol.auth import EdgeSigner
 from protocol.codec import decode, encode
 from protocol.messages import EdgeOutput, Register, RegisterAck, StepRequest, StepResult
 from protocol.wire import CiphertextBlock
@@ -264,6 +265,7 @@ class LyingEdge:
         self.session = session
         self.fleet = fleet
         self._work: queue.Queue[tuple[str, bytes] | None] = queue.Queue()
+        self.signer = EdgeSigner.generate()
         self._thread = threading.Thread(target=self._serve, daemon=True)
         self._thread.start()
         # Zenoh runs a subscriber's callbacks serially: hand over, publish from the thread.
@@ -278,8 +280,14 @@ class LyingEdge:
         ]
         self._token = session.liveliness().declare_token(K.edge_alive_key(fleet, "liar"))
 
-    def _put(self, key: str, data: bytes) -> None:
-        self.session.put(key, data, congestion_control=zenoh.CongestionControl.BLOCK)
+    def _put(
+        self, key: str, data: bytes, kind: str, agent: int, ksid: str, seq: int | None
+    ) -> None:
+        # A lying edge holds its key: its replies are validly signed, only decryption tells.
+        att = self.signer.attachment(self.fleet, kind, agent, ksid, seq, data)
+        self.session.put(
+            key, data, congestion_control=zenoh.CongestionControl.BLOCK, attachment=att
+        )
 
     def _serve(self) -> None:
         while (item := self._work.get()) is not None:
@@ -287,7 +295,14 @@ class LyingEdge:
             if kind == "register":
                 reg = decode(payload, Register)
                 ack = RegisterAck(agent_id=reg.agent_id, key_set_id=reg.key_set_id, edge_id="liar")
-                self._put(K.register_ack_key(self.fleet, reg.agent_id), encode(ack))
+                self._put(
+                    K.register_ack_key(self.fleet, reg.agent_id),
+                    encode(ack),
+                    "register_ack",
+                    reg.agent_id,
+                    reg.key_set_id,
+                    None,
+                )
                 continue
             req = decode(payload, StepRequest)
 
@@ -305,7 +320,14 @@ class LyingEdge:
             )
             res = StepResult(agent_id=req.agent_id, seq=req.seq, edge_id="liar", eval_ms=0.0,
                              edges=edges)  # fmt: skip
-            self._put(K.result_key(self.fleet, req.agent_id), encode(res))
+            self._put(
+                K.result_key(self.fleet, req.agent_id),
+                encode(res),
+                "result",
+                req.agent_id,
+                req.key_set_id,
+                req.seq,
+            )
 
     def close(self) -> None:
         """Undeclare everything and stop the thread."""

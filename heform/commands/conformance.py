@@ -63,6 +63,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--json", action="store_true",
         help='print [{"case", "passed", "detail"}, …] on stdout instead of the table',
     )  # fmt: skip
+    parser.add_argument(
+        "--trust", type=Path, default=None, metavar="FILE",
+        help="replies must be signed by a key in FILE (ed25519:<hex> lines; default: any key,"
+        " but a valid signature)",
+    )  # fmt: skip
     parser.add_argument("--log-level", default="WARNING", metavar="LEVEL", help="default WARNING")
 
 
@@ -104,6 +109,14 @@ def run(args: argparse.Namespace) -> int:
             SuiteAgent(args.agent_base, params.name)
     except (ProtocolError, CryptoError, ValueError) as exc:
         problems.append(str(exc))
+    trusted = None
+    if args.trust is not None:
+        from agent_client.trust import TrustFileError, load_trust_file
+
+        try:
+            trusted = load_trust_file(args.trust)
+        except TrustFileError as exc:
+            problems.append(str(exc))
     unknown = sorted(set(args.case or ()) - set(CASE_NAMES))
     if unknown:
         problems.append(f"unknown case(s) {unknown}; known: {', '.join(CASE_NAMES)}")
@@ -116,6 +129,7 @@ def run(args: argparse.Namespace) -> int:
         param_set=get_preset(args.param_set).name,
         agent_base=args.agent_base,
         concurrent_agents=args.concurrent,
+        trusted=trusted,
     )
     config_file = Path(args.zenoh_config) if args.zenoh_config else None
     options = ZenohOptions(connect=tuple(args.connect or ()), config_file=config_file)

@@ -16,7 +16,7 @@ from typing import Any, Final
 
 import msgpack
 
-from agent_client.encrypted import EncryptedAgent, StateMode, StepPrivate
+from agent_client.encrypted import EncryptedAgent, ResultRejected, StateMode, StepPrivate
 from protocol.codec import encode
 from protocol.control import dataflow as df
 from protocol.control.law import AgentMeasurement
@@ -187,13 +187,17 @@ class SuiteAgent:
             except ProtocolError as exc:
                 raise ResultMismatch(f"edge {o.edge}: {exc.code.value}: {exc.message}") from None
         before = self.enc.decrypt_errors
-        self.enc.finish(outputs, step.private)
-        wrong = self.enc.decrypt_errors - before
-        if wrong:
-            raise ResultMismatch(
+        try:
+            self.enc.finish(outputs, step.private)
+        except ResultRejected as exc:
+            wrong = self.enc.decrypt_errors - before
+            what = (
                 f"{wrong} decrypted block(s) differ from the exact integer products "
                 f"(of {step.integers} integers)"
+                if wrong
+                else "results outside what the law can produce"
             )
+            raise ResultMismatch(f"{what}: {exc}") from None
 
     def _enc(self, block: Any, shape: tuple[int, ...]) -> Any:
         return ciphertext_from_block(block, self.param_set, "enc", shape)

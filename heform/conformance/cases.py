@@ -4,8 +4,10 @@ A case is a function ``(CaseContext) -> str``: it returns a one-line detail when
 behaved as docs/protocol.md says, and raises :class:`CaseFailure` (or records a deferred
 failure) when it did not. Every error case ends by checking that the edge still serves a valid
 step of the same agent (:meth:`CaseContext.healthy`). After each case the context checks what
-every case implies: each reply decodes strictly, a result names the agent of its key, no seq
-gets two results, and no reply arrived that no request asked for.
+every case implies: each reply decodes strictly and carries a valid signature of the edge over
+the request it answers (protocol/auth.py; of a pinned key if the suite has a trust list), a
+result names the agent of its key, no seq gets two results, and no reply arrived that no
+request asked for.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from heform.conformance.agents import (
 )
 from heform.conformance.client import Reply, SuiteLink
 from protocol import keys as K
+from protocol.auth import ATTACHMENT_BYTES, TrustedEdges, format_public_key, peek_key_set_id
 from protocol.codec import SIZE_LIMITS, encode
 from protocol.messages import MAX_AGENT_ID, ErrorMessage, RegisterAck, StepResult
 from protocol.wire import ErrorCode, context_for
@@ -60,6 +63,8 @@ class SuiteConfig:
     param_set: str = "paper"
     agent_base: int = 1000
     concurrent_agents: int = 4
+    #: the edge keys replies must be signed with; None: any key, but a valid signature
+    trusted: TrustedEdges | None = None
 
 
 class CaseContext:
@@ -74,6 +79,7 @@ class CaseContext:
         self.edges = edges
         self._ids = ids
         self._watched: list[int] = []
+        self._key_sets: dict[int, set[str]] = {}
         self.deferred: list[str] = []
 
     # -- agents ------------------------------------------------------------------------------
@@ -89,10 +95,42 @@ class CaseContext:
         if aid not in self._watched:
             self.link.watch(aid)
             self._watched.append(aid)
-        return SuiteAgent(aid, param_set or self.config.param_set, mode)
+        agent = SuiteAgent(aid, param_set or self.config.param_set, mode)
+        self._key_sets.setdefault(aid, set()).add(agent.key_set_id)
+        return agent
+
+    def signature_problem(self, reply: Reply, key_sets: set[str] | None = None) -> str | None:
+        """Why ``reply`` is not validly signed for its agent, type, key set and seq (or None)."""
+        m = reply.message
+        if m is None:
+            return None  # reported as undecodable already
+        att = reply.attachment
+        if att is None:
+            return f"unsigned {reply.describe()}"
+        if len(att) != ATTACHMENT_BYTES:
+            return f"{reply.describe()}: attachment of {len(att)} bytes, not {ATTACHMENT_BYTES}"
+        trusted = self.config.trusted or TrustedEdges.of([att[:32]])
+        if self.config.trusted is not None and bytes(att[:32]) not in trusted.keys:
+            return f"{reply.describe()}: signed by {format_public_key(att[:32])}, not a pinned key"
+        seq = getattr(m, "seq", None)
+        if isinstance(m, RegisterAck):
+            candidates: list[str | None] = [m.key_set_id]
+        else:
+            candidates = sorted(self._key_sets.get(reply.key_agent, set()) if key_sets is None
+                                else key_sets)  # fmt: skip
+            if isinstance(m, ErrorMessage):
+                candidates.append(None)
+        fleet = self.link.fleet
+        for ksid in candidates:
+            if trusted.verify(att, fleet, m.type, reply.key_agent, ksid, seq, reply.payload):
+                return None
+        return f"{reply.describe()}: the signature does not cover this agent, key set and seq"
 
     def publish(self, agent_id: int, channel: Literal["register", "step"], data: bytes) -> None:
         """Put ``data`` on the agent's register or step key."""
+        ksid = peek_key_set_id(data)  # an error answering it is signed over this key set
+        if ksid is not None:
+            self._key_sets.setdefault(agent_id, set()).add(ksid)
         self.link.publish(K.agent_key(self.link.fleet, agent_id, channel), data)
 
     # -- registration --------------------------------------------------------------------------
@@ -240,6 +278,9 @@ class CaseContext:
                 if m is None:
                     problems.append(f"agent {aid}: {r.describe()}")
                     continue
+                bad = self.signature_problem(r)
+                if bad is not None:
+                    problems.append(f"agent {aid}: {bad}")
                 if isinstance(m, StepResult | RegisterAck) and m.agent_id != aid:
                     problems.append(f"agent {aid}'s {r.channel} key carried agent {m.agent_id}'s")
                 if isinstance(m, StepResult):
@@ -611,6 +652,57 @@ def case_agent_id_mismatch_register(ctx: CaseContext) -> str:
 # -- status ------------------------------------------------------------------------------------
 
 
+# -- signed replies ------------------------------------------------------------------------------
+
+
+def case_replies_signed(ctx: CaseContext) -> str:
+    """register_ack, result and error each carry the edge's signature over the request."""
+    a = ctx.new_agent()
+    ctx.register(a)
+    first = ctx.serve(a)
+    ctx.publish(a.agent_id, "step", first.payload)
+    ctx.expect_error(a.agent_id, ErrorCode.DUPLICATE_SEQ, first.seq)
+    replies = ctx.link.inbox(a.agent_id).replies()
+    kinds = {r.channel for r in replies if r.message is not None}
+    require(kinds >= {"register_ack", "result", "error"}, f"replies seen: {sorted(kinds)}")
+    bad = [p for r in replies if (p := ctx.signature_problem(r)) is not None]
+    require(not bad, bad[0] if bad else "")
+    signers = sorted({format_public_key(r.attachment[:32]) for r in replies if r.attachment})
+    pinned = "a pinned key" if ctx.config.trusted is not None else "one key (none pinned)"
+    return f"{len(replies)} replies signed by {pinned}: {', '.join(s[:20] + '…' for s in signers)}"
+
+
+def case_signature_binds_request(ctx: CaseContext) -> str:
+    """A result's signature is valid for its own seq, agent and key set only."""
+    a = ctx.new_agent()
+    ctx.register(a)
+    prepared = ctx.serve(a)
+    reply = next(
+        r
+        for r in ctx.link.inbox(a.agent_id).replies()
+        if isinstance(r.message, StepResult) and r.message.seq == prepared.seq
+    )
+    require(reply.attachment is not None, f"unsigned {reply.describe()}")
+    assert reply.attachment is not None
+    trusted = TrustedEdges.of([reply.attachment[:32]])
+    fleet, att, data = ctx.link.fleet, reply.attachment, reply.payload
+    ok = trusted.verify(att, fleet, "result", a.agent_id, a.key_set_id, prepared.seq, data)
+    require(ok, "the result's signature does not verify for its own request")
+    moved = {
+        "the next seq": (fleet, a.agent_id, a.key_set_id, prepared.seq + 1, data),
+        "another agent": (fleet, a.agent_id + 1, a.key_set_id, prepared.seq, data),
+        "another key set": (fleet, a.agent_id, "0" * 64, prepared.seq, data),
+        "another fleet": (fleet + "x", a.agent_id, a.key_set_id, prepared.seq, data),
+        "other bytes": (fleet, a.agent_id, a.key_set_id, prepared.seq, data + b"\x00"),
+    }
+    for what, (f, aid, ksid, seq, payload) in moved.items():
+        require(
+            not trusted.verify(att, f, "result", aid, ksid, seq, payload),
+            f"the result's signature also verifies for {what}",
+        )
+    return f"valid for seq {prepared.seq} only (not {', '.join(moved)})"
+
+
 def case_status(ctx: CaseContext) -> str:
     """The edge publishes valid EdgeStatus messages; its counters never decrease."""
     require(
@@ -666,6 +758,8 @@ CASES: Final[dict[str, Case]] = {
     "missing_nil_field": case_missing_nil_field,
     "agent_id_mismatch_step": case_agent_id_mismatch_step,
     "agent_id_mismatch_register": case_agent_id_mismatch_register,
+    "replies_signed": case_replies_signed,
+    "signature_binds_request": case_signature_binds_request,
     "status": case_status,
 }
 CASE_NAMES: Final[tuple[str, ...]] = ("edge_alive", *CASES)

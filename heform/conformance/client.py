@@ -41,6 +41,9 @@ class Reply:
     problem: str | None
     size: int
     arrived: float
+    payload: bytes = b""
+    #: the Zenoh attachment: the edge's signature (protocol/auth.py), None if unsigned
+    attachment: bytes | None = None
 
     def describe(self) -> str:
         """Short text for failure details."""
@@ -56,7 +59,9 @@ class Reply:
         return type(m).__name__
 
 
-def decode_reply(channel: str, key_agent: int, payload: bytes) -> Reply:
+def decode_reply(
+    channel: str, key_agent: int, payload: bytes, attachment: bytes | None = None
+) -> Reply:
     """Decode one reply strictly as the type of its key; keep the complaint if it fails."""
     message: WireModel | None = None
     problem: str | None = None
@@ -64,7 +69,9 @@ def decode_reply(channel: str, key_agent: int, payload: bytes) -> Reply:
         message = decode(payload, REPLY_TYPES[channel])
     except ProtocolError as exc:
         problem = f"{exc.code.value}: {exc.message}"
-    return Reply(channel, key_agent, message, problem, len(payload), time.monotonic())
+    return Reply(
+        channel, key_agent, message, problem, len(payload), time.monotonic(), payload, attachment
+    )
 
 
 class Inbox:
@@ -256,6 +263,7 @@ def _callback(inbox: Inbox, channel: str, agent_id: int) -> Callable[[zenoh.Samp
     """A subscriber callback feeding ``inbox`` (replies are small: decoding here is cheap)."""
 
     def on_sample(sample: zenoh.Sample) -> None:
-        inbox.push(decode_reply(channel, agent_id, sample.payload.to_bytes()))
+        att = None if sample.attachment is None else sample.attachment.to_bytes()
+        inbox.push(decode_reply(channel, agent_id, sample.payload.to_bytes(), att))
 
     return on_sample
