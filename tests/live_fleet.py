@@ -242,6 +242,9 @@ class Observer:
             return [(a, s) for _, a, s in self.steps if a in agents and (a, s) not in replied]
 
 
+TRUST_FILE: Final = "trusted-edges.txt"
+
+
 @dataclass
 class Fleet:
     """Router, edges, agents and sim of one test, plus an observer; stops them all on exit."""
@@ -333,18 +336,15 @@ class Fleet:
         """One reply-signing key for every edge of the fleet (made on first use)."""
         path = self.dir / "edge-signing.key"
         if not path.exists():
-            write_trust_file(
-                self.trust_file, [format_public_key(create_signing_key(path).public_key)]
-            )
+            signer = create_signing_key(path)
+            write_trust_file(self.dir / TRUST_FILE, [format_public_key(signer.public_key)])
         return path
 
     @property
     def trust_file(self) -> Path:
         """The agents' trust file: the fleet's edge key."""
-        path = self.dir / "trusted-edges.txt"
-        if not path.exists():
-            _ = self.signing_key
-        return path
+        _ = self.signing_key
+        return self.dir / TRUST_FILE
 
     def agent_metrics_path(self, i: int, tag: str = "") -> Path:
         """Where agent i writes its metrics."""

@@ -30,9 +30,11 @@ from agent_client.daemon import (  # noqa: E402
 from agent_client.encrypted import EncryptedAgent  # noqa: E402
 from edge_server.daemon import outputs_to_wire  # noqa: E402
 from edge_server.evaluate import evaluate_step  # noqa: E402
+from edge_server.signing import create_signing_key, load_signing_key  # noqa: E402
 from heform.supervisor import free_port, port_accepting, wait_for  # noqa: E402
 from heform.zenoh_config import ZenohOptions, open_session  # noqa: E402
 from protocol import keys as K  # noqa: E402
+from protocol.auth import EdgeSigner  # noqa: E402
 from protocol.codec import decode, encode  # noqa: E402
 from protocol.control.scenario import paper_scenario  # noqa: E402
 from protocol.crypto.params import get_preset  # noqa: E402
@@ -100,11 +102,19 @@ def edge_alive(session: zenoh.Session, edge_id: str, fleet: str) -> bool:
     return any(r.ok is not None for r in replies)
 
 
+def edge_signer(path: Path) -> EdgeSigner:
+    """The reply-signing key at ``path`` (made on first use): what agents of a test trust."""
+    return load_signing_key(path) if path.exists() else create_signing_key(path)
+
+
 def start_edge(
     router: str, session: zenoh.Session, tmp: Path, edge_id: str, *extra: str, fleet: str = FLEET
 ) -> subprocess.Popen[bytes]:
-    """An edge process, returned once its liveliness token is visible."""
-    argv = ["edge", "--connect", router, "--fleet", fleet, "--edge-id", edge_id, *extra]
+    """An edge process (signing with :func:`edge_signer`'s key), once its token is visible."""
+    key = tmp / "edge-signing.key"
+    edge_signer(key)
+    argv = ["edge", "--connect", router, "--fleet", fleet, "--edge-id", edge_id,
+            "--signing-key", str(key), *extra]  # fmt: skip
     proc = start([*argv, "--status-period", "0.2"], tmp / f"{edge_id}.log")
     wait_for(
         lambda: edge_alive(session, edge_id, fleet),
@@ -346,7 +356,10 @@ def test_edge_restart_agent_reregisters_and_continues(
     daemon = None
     try:
         stop_event = threading.Event()
-        config = AgentConfig(agent_id=2, fleet=fleet, lockstep=True, seed=3, deadline_ms=10_000)
+        trust = (edge_signer(tmp_path / "edge-signing.key").public_key,)
+        config = AgentConfig(
+            agent_id=2, fleet=fleet, lockstep=True, deadline_ms=10_000, trusted_edge_keys=trust
+        )
         daemon = AgentDaemon(session, config, stop=stop_event)
         daemon.register()
         m = make_world(daemon.scenario).measure()[2]

@@ -15,7 +15,10 @@ as the quantised integers the agent encrypts.
 from __future__ import annotations
 
 import base64
+import json
 import struct
+import subprocess
+import sys
 import threading
 from collections import Counter
 from collections.abc import Iterable
@@ -33,8 +36,10 @@ from live_fleet import assert_converged, fleet_dir  # noqa: E402
 from agent_client.daemon import eval_keys_to_wire  # noqa: E402
 from agent_client.encrypted import EncryptedAgent  # noqa: E402
 from agent_client.keyfile import KeyThenFreshRng, read_seed  # noqa: E402
+from heform.zenoh_config import ZenohOptions, open_session  # noqa: E402
 from protocol import keys as K  # noqa: E402
 from protocol import sim_messages as S  # noqa: E402
+from protocol.auth import ATTACHMENT_BYTES  # noqa: E402
 from protocol.codec import decode  # noqa: E402
 from protocol.control.encoding import Encoding  # noqa: E402
 from protocol.control.quantizers import quantize_log  # noqa: E402
@@ -245,7 +250,12 @@ def test_no_secret_and_no_plaintext_crosses_the_edge_bus(tmp_path: Path) -> None
     assert hits == [], hits[:10]
 
     # 2. Every payload is a strict protocol message; its bulk is ciphertext, nothing else.
-    assert all(a is None for _, _, a in bus), "attachments on the edge bus"
+    # Attachments: only on edge replies, each the edge's 96-byte signature (protocol/auth.py).
+    for k, _, a in bus:
+        if k.rsplit("/", 1)[-1] in ("result", "register_ack", "error"):
+            assert a is not None and len(a) == ATTACHMENT_BYTES, k
+        else:
+            assert a is None, f"attachment on {k}"
     for k, p, _ in bus:
         msg = decode(p, K.expected_type(k))
         blocks = _blocks(msg)
@@ -269,3 +279,74 @@ def test_no_secret_and_no_plaintext_crosses_the_edge_bus(tmp_path: Path) -> None
     # 3. The sim link carried the plaintext, and only there (sanity of the search itself).
     sim_hay = b"\x00".join(p for _, p in sim)
     assert find_patterns(sim_hay, {k: v for k, v in patterns.items() if "float64 BE" in v})
+
+
+def test_a_default_heform_up_run_has_keys_no_public_seed_rebuilds(tmp_path: Path) -> None:
+    """The README's path (``heform up``, no key flags): the keys come from the OS.
+
+    The review rebuilt agent 1's key from the world seed heform up passed to every agent. Here
+    an observer records a default run; no seed a user could guess (the world seed, 0…15, the
+    agent ids) gives any agent's key set, two runs on the same seed have different key sets,
+    and the measurements stay off the edge bus.
+    """
+    from agent_client.daemon import agent_rng
+    from heform.supervisor import free_port
+
+    rec = Recorder()
+    runs = []
+    for _ in range(2):
+        port = free_port()
+        endpoint = f"tcp/127.0.0.1:{port}"
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "heform", "up", "--listen", endpoint, "--lockstep",
+             "--duration", "2", "--json", "--rerun", "off", "--seed", "0"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        session = None
+        try:
+            if not runs:  # record the first run's bus from as early as its router accepts
+                session = open_session(ZenohOptions(connect=(endpoint,)), timeout_s=60)
+                subs = [
+                    session.declare_subscriber(f"{K.PREFIX}/**", rec.on_bus),
+                    session.declare_subscriber(f"{S.SIM_PREFIX}/**", rec.on_sim),
+                ]
+            out, err = proc.communicate(timeout=240)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            if session is not None:
+                for sub in subs:
+                    sub.undeclare()
+                session.close()
+        assert proc.returncode == 0, err[-3000:]
+        runs.append(json.loads(out))
+    first, second = ({a["key_set_id"] for a in r["agents"]} for r in runs)
+    assert len(first) == 3 and not first & second
+    assert all(r["insecure_key_seed"] is None for r in runs)
+    assert all(a["insecure_key_seed"] is None for r in runs for a in r["agents"])
+    assert runs[0]["security_bits"] < 64 and runs[0]["demonstration"] is True
+
+    params = get_preset(PRESET)
+    scenario = build_scenario("triangle", None)
+    rebuilt = set()
+    for seed in range(16):
+        for i in range(3):
+            rng = agent_rng(i, insecure_key_seed=seed, key_seed=None)
+            agent = EncryptedAgent(scenario.agent_law(i), params, rng=rng,
+                                   estimator=scenario.estimator)  # fmt: skip
+            rebuilt.add(key_set_id(eval_keys_to_wire(agent.eval_keys)))
+            agent.close()
+    assert not rebuilt & (first | second)
+
+    with rec.lock:
+        bus, sim = list(rec.bus), list(rec.sim)
+    steps = [p for k, p, _ in bus if k.endswith("/step")]
+    assert steps, "the observer saw no step of the run"
+    assert {decode(p, K.expected_type(k)).key_set_id for k, p, _ in bus
+            if k.endswith("/step")} <= first  # fmt: skip
+    measurements = [S.decode_as(p, S.Measurement) for k, p in sim if k.endswith("/measurement")]
+    assert measurements
+    width = EncryptedAgent(scenario.agent_law(0), params).ctx.ring.width
+    patterns = measurement_patterns(measurements, params.q, width)
+    haystack = b"\x00".join(p for _, p, _ in bus)
+    assert find_patterns(haystack, patterns) == []

@@ -16,7 +16,7 @@ import statistics
 import sys
 import time
 from dataclasses import asdict, dataclass
-from typing import Final
+from typing import Any, Final
 
 NAME: Final = "step"
 HELP: Final = "time one whole agent step (encrypt, edge evaluation, decrypt) in process"
@@ -44,6 +44,12 @@ class StepRow:
     ratio: float | None
     target_ms: float | None
     decrypt_errors: int
+    #: the edge's Ed25519 signature of the encoded result, and the agent's verification (µs)
+    sign_us_median: float
+    verify_signature_us_median: float
+    #: the agent's result checks in finish: with the plaintext comparison (verify) and without
+    check_us_median: float
+    check_no_verify_us_median: float
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -84,12 +90,15 @@ def _bench(family: str, n: int, samples: int, deadline: float, meas: list) -> li
     from agent_client.encrypted import EncryptedAgent
     from edge_server.evaluate import evaluate_step
     from heform.reproduce.reference_step import ReferenceAgent
+    from protocol.auth import EdgeSigner, TrustedEdges
     from protocol.control.scenario import paper_scenario
     from protocol.crypto.params import get_preset
     from protocol.crypto.rng import CryptoRng
 
     ps = get_preset(_preset(family, n))
     law = paper_scenario().agent_law(0)
+    signer = EdgeSigner.generate()
+    trust = TrustedEdges.of([signer.public_key])
     rows = []
     ref_ms: float | None = None
     if family == "paper":
@@ -110,6 +119,7 @@ def _bench(family: str, n: int, samples: int, deadline: float, meas: list) -> li
             # Offline work is done: stop the filler so it does not compete for the 2 cores.
             agent.pool.close()
         a_times, e_times = [], []
+        sign_t, verify_t, check_t, check_nv_t = [], [], [], []
         for m in (meas * (1 + samples // len(meas)))[:samples]:
             t0 = time.perf_counter()
             inputs, private = agent.prepare(m)
@@ -120,6 +130,11 @@ def _bench(family: str, n: int, samples: int, deadline: float, meas: list) -> li
             t3 = time.perf_counter()
             a_times.append((t1 - t0) + (t3 - t2))
             e_times.append(t2 - t1)
+            st, vt, ct, cn = _auth_and_check_us(agent, out, private, signer, trust)
+            sign_t.append(st)
+            verify_t.append(vt)
+            check_t.append(ct)
+            check_nv_t.append(cn)
         agent.close()
         totals = sorted(a + e for a, e in zip(a_times, e_times, strict=True))
         total = 1e3 * statistics.median(totals)
@@ -137,9 +152,52 @@ def _bench(family: str, n: int, samples: int, deadline: float, meas: list) -> li
                 ratio=None if ref_ms is None else ref_ms / total,
                 target_ms=TARGETS_MS.get(n) if family == "paper" and variant == "pooled" else None,
                 decrypt_errors=agent.decrypt_errors,
+                sign_us_median=statistics.median(sign_t),
+                verify_signature_us_median=statistics.median(verify_t),
+                check_us_median=statistics.median(check_t),
+                check_no_verify_us_median=statistics.median(check_nv_t),
             )
         )
     return rows
+
+
+def _auth_and_check_us(
+    agent: Any, out: Any, private: Any, signer: Any, trust: Any
+) -> tuple[float, float, float, float]:
+    """µs of: signing the encoded result, verifying it, finish's checks with and without verify.
+
+    The result is encoded as the edge sends it; the checks run on the step's decryptions (the
+    expected integers are computed in prepare either way: a few integer products per edge).
+    """
+    from edge_server.daemon import outputs_to_wire
+    from protocol.codec import encode
+    from protocol.messages import StepResult
+
+    data = encode(
+        StepResult(agent_id=0, seq=1, edge_id="bench", eval_ms=0.0, edges=outputs_to_wire(out))
+    )
+    ksid = "ab" * 32
+    t0 = time.perf_counter()
+    att = signer.attachment("bench", "result", 0, ksid, 1, data)
+    t1 = time.perf_counter()
+    ok = trust.verify(att, "bench", "result", 0, ksid, 1, data)
+    t2 = time.perf_counter()
+    assert ok
+    parts = []
+    for pe, o in zip(private.edges, out, strict=True):
+        parts.append(o.gradient)
+        if pe.expect_comp is not None:
+            parts.extend([o.compensation, o.xi_next])
+    ints, noises = agent._dec_all(parts)
+    verify = agent.verify
+    t3 = time.perf_counter()
+    agent._check(private, ints, noises)
+    t4 = time.perf_counter()
+    agent.verify = False
+    agent._check(private, ints, noises)
+    t5 = time.perf_counter()
+    agent.verify = verify
+    return 1e6 * (t1 - t0), 1e6 * (t2 - t1), 1e6 * (t4 - t3), 1e6 * (t5 - t4)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -157,6 +215,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     head = f"{'preset':<14}{'variant':<8}{'agent ms':>10}{'edge ms':>10}{'total ms':>10}"
     print(head + f"{'p90 ms':>9}{'ref ms':>11}{'ratio':>8}{'target':>8}")
+    auth_rows = rows
     for r in rows:
         ref = "—" if r.reference_ms_median is None else f"{r.reference_ms_median:.1f}"
         ratio = "—" if r.ratio is None else f"{r.ratio:.0f}×"
@@ -168,5 +227,15 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"{r.preset:<14}{r.variant:<8}{r.agent_ms_median:>10.2f}{r.edge_ms_median:>10.2f}"
             f"{r.total_ms_median:>10.2f}{r.total_ms_p90:>9.2f}{ref:>11}{ratio:>8} {target}"
+        )
+    print(
+        f"\n{'preset':<14}{'variant':<8}{'sign us':>9}{'verify-sig us':>15}"
+        f"{'checks us':>11}{'no-verify us':>14}"
+    )
+    for r in auth_rows:
+        print(
+            f"{r.preset:<14}{r.variant:<8}{r.sign_us_median:>9.1f}"
+            f"{r.verify_signature_us_median:>15.1f}{r.check_us_median:>11.1f}"
+            f"{r.check_no_verify_us_median:>14.1f}"
         )
     return 0
