@@ -96,7 +96,7 @@ class RingParamSet(BaseModel):
 
     # -- derived values ------------------------------------------------------------------
     @cached_property
-    def Q(self) -> int:  # noqa: N802 - the paper's name
+    def Q(self) -> int:
         """Ciphertext modulus Q = Π q_j."""
         return math.prod(self.primes)
 
@@ -175,7 +175,7 @@ class RingParamSet(BaseModel):
     def within_he_standard(self) -> bool:
         """n and log2 Q lie inside the HE standard's 128-bit classical row (ternary)."""
         cap = self.he_standard_max_log_q
-        return cap is not None and self.Q <= 1 << cap
+        return cap is not None and 1 << cap >= self.Q
 
     @property
     def demonstration(self) -> bool:
