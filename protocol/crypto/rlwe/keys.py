@@ -1,0 +1,321 @@
+"""The secret-key side: keygen, Enc (RLWE), Enc2 (RGSW), Dec, and the RGSW-of-zero pool.
+
+Message encoding: an integer m ∈ Z_t = [−t/2, t/2) is the **constant coefficient** of the
+message polynomial; a sequence of up to n integers fills coefficients 0, 1, … (the rest 0).
+Enc carries it at scale Δ = ⌊Q/t⌋: b = −a·s + Δ·x + e. An RGSW of an integer multiplies every
+coefficient by it, so a packed RLWE is multiplied slot by slot by the same m.
+
+Enc2(m) = Z + m·G where Z is an RGSW of zero (2d fresh RLWE encryptions of 0, NTT domain) and
+G the gadget matrix: row i < d gets m·B^i added to its b part, row d + i to its a part. In the
+NTT domain the constant polynomial m·B^i is m·B^i in every slot, so an online Enc2 from a pooled
+Z costs 2d·k·n modular additions. A Z is handed out once and never reused.
+
+Randomness: every value comes from :class:`CryptoRng` — the ternary secret, the discrete
+Gaussian (σ = 3.2, cut at 12σ), the uniform ``a`` parts and the 32-byte seeds.
+
+>>> from protocol.crypto.rlwe.params import get_ring_preset
+>>> ps, rng = get_ring_preset("rlwe-4096@N32"), CryptoRng.from_seed(5)
+>>> sk = keygen(ps, rng)
+>>> dec(sk, enc(sk, -12345, rng)), dec_coeffs(sk, enc(sk, [1, -2, 3], rng), 4)
+(-12345, [1, -2, 3, 0])
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from protocol.crypto.errors import PlaintextRangeError
+from protocol.crypto.rlwe.ciphertext import (
+    SEED_BYTES,
+    RgswCiphertext,
+    RlweCiphertext,
+    expand_a,
+    uniform_ntt,
+)
+from protocol.crypto.rlwe.params import RingParamSet
+from protocol.crypto.rlwe.rns import RnsContext
+from protocol.crypto.rng import CryptoRng
+
+U64 = npt.NDArray[np.uint64]
+I64 = npt.NDArray[np.int64]
+
+
+@dataclass(frozen=True, eq=False)
+class RingSecretKey:
+    """A ternary secret s ∈ {−1, 0, 1}^n and its NTT-domain residues. Never leaves its agent."""
+
+    params: RingParamSet
+    s: I64
+    s_hat: U64
+
+    def __repr__(self) -> str:  # never print key material
+        return f"RingSecretKey(params={self.params.name!r}, n={self.params.n}, <redacted>)"
+
+
+@dataclass(frozen=True, eq=False)
+class RgswZero:
+    """An RGSW encryption of zero (NTT domain) and the seed of its rows 0 … d−1."""
+
+    data: U64
+    seed: bytes
+
+
+def keygen(params: RingParamSet, rng: CryptoRng | None = None) -> RingSecretKey:
+    """A fresh ternary secret key."""
+    rng = rng or CryptoRng()
+    ctx = RnsContext.of(params)
+    s = rng.ternary(params.n)
+    return RingSecretKey(params, s, ctx.ntt(ctx.from_small(s)))
+
+
+def _message(params: RingParamSet, m: int | Sequence[int]) -> list[int]:
+    values = [int(m)] if isinstance(m, int | np.integer) else [int(v) for v in m]
+    if len(values) > params.n:
+        raise PlaintextRangeError(f"{len(values)} messages exceed the ring degree {params.n}")
+    lo, hi = -(params.t // 2), params.t - params.t // 2
+    for v in values:
+        if not lo <= v < hi:
+            raise PlaintextRangeError(f"message {v} outside Z_t = [{lo}, {hi}) for t = {params.t}")
+    return values
+
+
+def _gaussian(params: RingParamSet, rng: CryptoRng, count: int) -> I64:
+    return rng.discrete_gaussian(params.sigma, count)
+
+
+def enc(
+    sk: RingSecretKey,
+    m: int | Sequence[int],
+    rng: CryptoRng | None = None,
+    *,
+    seeded: bool = True,
+    error: I64 | None = None,
+) -> RlweCiphertext:
+    """RLWE(m): b = −a·s + Δ·x + e, coefficient domain; ``a`` from a fresh seed when seeded.
+
+    ``error`` replaces the sampled e (tests and test vectors only).
+    """
+    ps = sk.params
+    rng = rng or CryptoRng()
+    ctx = RnsContext.of(ps)
+    values = _message(ps, m)
+    if seeded:
+        seed: bytes | None = rng.bytes(SEED_BYTES)
+        a_hat = expand_a(ps, seed, 0)
+    else:
+        seed = None
+        a_hat = uniform_ntt(ps, rng, 1)[0]
+    e = _gaussian(ps, rng, ps.n) if error is None else np.asarray(error, dtype=np.int64)
+    plain = e.astype(object)
+    for i, v in enumerate(values):
+        plain[i] += ps.delta * v
+    pt = ctx.from_ints(list(plain))
+    a = ctx.intt(a_hat)
+    a_s = ctx.intt(ctx.mulmod(a_hat, sk.s_hat))
+    b = ctx.sub(pt, a_s)
+    return RlweCiphertext(ps, np.ascontiguousarray(np.stack([b, a])), seed)
+
+
+def phase(sk: RingSecretKey, c: RlweCiphertext) -> U64:
+    """b + a·s, residues (k, n) in the coefficient domain."""
+    ctx = RnsContext.of(sk.params)
+    a_s = ctx.intt(ctx.mulmod(ctx.ntt(c.data[1]), sk.s_hat))
+    return ctx.add(c.data[0], a_s)
+
+
+def _centred(ps: RingParamSet, values: list[int]) -> list[int]:
+    half = ps.Q // 2
+    return [v - ps.Q if v >= ps.Q - half else v for v in values]
+
+
+def _decode(ps: RingParamSet, x: int) -> tuple[int, int]:
+    """(message, noise) of one centred phase coefficient: m = ⌈x/Δ⌋ centred in Z_t."""
+    delta = ps.delta
+    m = (2 * x + delta) // (2 * delta)
+    noise = x - delta * m
+    m = (m + ps.t // 2) % ps.t - ps.t // 2
+    return m, noise
+
+
+def _phase_ints(sk: RingSecretKey, c: RlweCiphertext, count: int) -> list[int]:
+    ps = sk.params
+    ph = phase(sk, c)
+    ctx = RnsContext.of(ps)
+    crt = [(ps.Q // q) * pow(ps.Q // q, -1, q) for q in ps.primes]
+    vals = [
+        sum(w * int(ph[j, i]) for j, w in enumerate(crt)) % ps.Q for i in range(min(count, ps.n))
+    ]
+    del ctx
+    return _centred(ps, vals)
+
+
+def dec_coeffs(sk: RingSecretKey, c: RlweCiphertext, count: int) -> list[int]:
+    """The first ``count`` message coefficients, exact integers in Z_t."""
+    return [_decode(sk.params, x)[0] for x in _phase_ints(sk, c, count)]
+
+
+def dec(sk: RingSecretKey, c: RlweCiphertext) -> int:
+    """The constant coefficient's message: the exact integer."""
+    return dec_coeffs(sk, c, 1)[0]
+
+
+def noise(sk: RingSecretKey, c: RlweCiphertext, count: int | None = None) -> list[int]:
+    """Exact noise of the first ``count`` coefficients (all by default): phase − Δ·⌈phase/Δ⌋."""
+    ps = sk.params
+    return [_decode(ps, x)[1] for x in _phase_ints(sk, c, ps.n if count is None else count)]
+
+
+# -- RGSW ------------------------------------------------------------------------------------
+def rgsw_zero(sk: RingSecretKey, rng: CryptoRng | None = None) -> RgswZero:
+    """An RGSW of zero Z: 2d RLWE encryptions of 0 in the NTT domain (the offline part).
+
+    Rows 0 … d−1 take their ``a`` from a fresh seed; rows d … 2d−1, whose ``a`` parts will carry
+    m·B^i, draw theirs straight from the CSPRNG: no seed anyone holds regenerates them.
+    """
+    ps = sk.params
+    rng = rng or CryptoRng()
+    ctx = RnsContext.of(ps)
+    d = ps.digits
+    seed = rng.bytes(SEED_BYTES)
+    a_hat = np.empty((ps.rows, ps.k, ps.n), dtype=np.uint64)
+    for r in range(d):
+        a_hat[r] = expand_a(ps, seed, r)
+    a_hat[d:] = uniform_ntt(ps, rng, d)
+    e_hat = ctx.ntt(ctx.from_small(_gaussian(ps, rng, ps.rows * ps.n).reshape(ps.rows, ps.n)))
+    b_hat = ctx.sub(e_hat, ctx.mulmod(a_hat, sk.s_hat))
+    data = np.empty((ps.rows, 2, ps.k, ps.n), dtype=np.uint64)
+    data[:, 0] = b_hat
+    data[:, 1] = a_hat
+    return RgswZero(data, seed)
+
+
+def gadget_constants(ps: RingParamSet, m: int) -> U64:
+    """(d, k) residues of m·B^i mod q_j."""
+    return np.array(
+        [[(m * (1 << (ps.base_bits * i))) % q for q in ps.primes] for i in range(ps.digits)],
+        dtype=np.uint64,
+    )
+
+
+def add_gadget(ps: RingParamSet, z: U64, m: int) -> U64:
+    """Z + m·G in place on the NTT-domain data of Z (returns it)."""
+    d = ps.digits
+    q = np.array(ps.primes, dtype=np.uint64)[:, None]
+    g = gadget_constants(ps, m)[:, :, None]  # (d, k, 1)
+    for part, rows in ((0, slice(0, d)), (1, slice(d, 2 * d))):
+        s = z[rows, part] + g
+        np.subtract(s, q, out=s, where=s >= q)
+        z[rows, part] = s
+    return z
+
+
+def enc2(
+    sk: RingSecretKey,
+    m: int,
+    rng: CryptoRng | None = None,
+    *,
+    pool: RgswPool | None = None,
+) -> RgswCiphertext:
+    """RGSW(m) = Z + m·G for an integer m; Z from ``pool`` when given (online cost only)."""
+    ps = sk.params
+    (m,) = _message(ps, int(m))
+    z = pool.take() if pool is not None else rgsw_zero(sk, rng)
+    return RgswCiphertext(ps, add_gadget(ps, z.data, m), z.seed)
+
+
+class RgswPool:
+    """A bounded pool of RGSW-of-zero blocks Z, refilled by a daemon thread.
+
+    The kernels release the GIL, so the filler runs beside its owner. ``take`` hands each Z
+    out once; a dry pool computes one on the spot and counts it in ``misses``.
+    """
+
+    def __init__(
+        self,
+        sk: RingSecretKey,
+        capacity: int = 16,
+        rng: CryptoRng | None = None,
+        start: bool = True,
+    ) -> None:
+        self._sk = sk
+        self.capacity = max(1, capacity)
+        self._rng = rng or CryptoRng()
+        self._miss_rng = self._rng.spawn("miss")
+        self._items: deque[RgswZero] = deque()
+        self._cond = threading.Condition()
+        self._stop = threading.Event()
+        self._idle = threading.Event()
+        self._idle.set()
+        self.misses = 0
+        self._thread: threading.Thread | None = None
+        if start:
+            self.start()
+
+    def start(self) -> None:
+        """Start the background filler."""
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._fill, name="rgsw-pool", daemon=True)
+            self._thread.start()
+
+    def _fill(self) -> None:
+        while not self._stop.is_set():
+            with self._cond:
+                while len(self._items) >= self.capacity and not self._stop.is_set():
+                    self._cond.wait(0.5)
+            while not self._idle.wait(0.5):
+                if self._stop.is_set():
+                    return
+            if self._stop.is_set():
+                return
+            z = rgsw_zero(self._sk, self._rng)
+            with self._cond:
+                self._items.append(z)
+                self._cond.notify_all()
+
+    def pause(self) -> None:
+        """Hold the filler after its current block."""
+        self._idle.clear()
+
+    def resume(self) -> None:
+        """Let the filler run again."""
+        self._idle.set()
+
+    def __len__(self) -> int:
+        with self._cond:
+            return len(self._items)
+
+    def wait_filled(self, count: int, timeout: float) -> bool:
+        """Block until ``count`` blocks are ready or ``timeout`` seconds pass."""
+        with self._cond:
+            return self._cond.wait_for(lambda: len(self._items) >= count, timeout)
+
+    def take(self) -> RgswZero:
+        """One Z (never handed out twice)."""
+        with self._cond:
+            z = self._items.popleft() if self._items else None
+            self._cond.notify_all()
+        if z is None:
+            self.misses += 1
+            z = rgsw_zero(self._sk, self._miss_rng)
+        return z
+
+    def close(self) -> None:
+        """Stop the filler thread."""
+        self._stop.set()
+        self._idle.set()
+        with self._cond:
+            self._cond.notify_all()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+
+    def __enter__(self) -> RgswPool:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
