@@ -93,7 +93,5 @@ def same_params(*items: RlweCiphertext | RgswCiphertext) -> RingParamSet:
     ps = items[0].params
     for c in items[1:]:
         if c.params is not ps and c.params != ps:
-            raise ParameterMismatchError(
-                f"ciphertext of {c.params.name!r} used with {ps.name!r}"
-            )
+            raise ParameterMismatchError(f"ciphertext of {c.params.name!r} used with {ps.name!r}")
     return ps

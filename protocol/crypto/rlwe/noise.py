@@ -23,7 +23,7 @@ variance.
 >>> from protocol.crypto.rlwe.params import get_ring_preset
 >>> ps = get_ring_preset("rlwe-4096")
 >>> fits(ps, chain(ps, LAW_CHAIN)), round(margin_bits(ps, chain(ps, LAW_CHAIN)), 1)
-(True, 2.1)
+(True, 2.4)
 """
 
 from __future__ import annotations

@@ -79,7 +79,7 @@ class RingParamSet(BaseModel):
         if not 2 <= self.t < big_q:
             raise ParameterError(f"t = {self.t} must lie in [2, Q)")
         base = 1 << self.base_bits
-        if base ** self.digits < big_q:
+        if base**self.digits < big_q:
             raise ParameterError(
                 f"gadget B^d = 2^{self.base_bits * self.digits} does not cover Q ≈ "
                 f"2^{math.log2(big_q):.1f}"

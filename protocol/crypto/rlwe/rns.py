@@ -325,9 +325,7 @@ class RnsContext:
         d = self.params.digits
         out = np.empty((c.shape[0] * d, self.k, self.n), dtype=np.uint64)
         kernel = decompose2_kernel if self.k == 2 else decompose_kernel
-        kernel(
-            c, self.q, self.one_s, self.ginv, self.ginv_s, self.params.base_bits, d, out
-        )
+        kernel(c, self.q, self.one_s, self.ginv, self.ginv_s, self.params.base_bits, d, out)
         return out
 
     def mac(self, dig_hat: U64, g_hat: U64) -> U64:
