@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final, Literal
 
 from edge_server.cache import RegistrationCache
+from edge_server.limits import DEFAULT_RATE_BURST, DEFAULT_RATE_PER_S, AgentRateLimiter
 from edge_server.replicas import ReplicaSet, peek_seq
 from edge_server.signing import load_or_create_signing_key, peek_key_set_id
 from protocol import keys as K
@@ -309,6 +310,8 @@ class EdgeMetrics:
     eval_ms: deque[float] = field(default_factory=lambda: deque(maxlen=METRICS_WINDOW))
     service_ms: deque[float] = field(default_factory=lambda: deque(maxlen=METRICS_WINDOW))
     queue_depth_max: int = 0
+    #: requests dropped at intake: over their agent's rate budget (edge_server/limits.py)
+    rate_limited: int = 0
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     def error(self, code: str) -> None:
@@ -336,6 +339,7 @@ class EdgeMetrics:
                 "service_ms_p50": percentile(sv, 50),
                 "service_ms_p99": percentile(sv, 99),
                 "queue_depth_max": self.queue_depth_max,
+                "rate_limited": self.rate_limited,
                 "cpu_s": _cpu_seconds(),
             }
 
@@ -375,6 +379,9 @@ class EdgeConfig:
     #: the reply-signing key (PKCS#8 PEM, 0600; made with PATH.pub if missing); None: a fresh
     #: key for this run only, whose public half is logged for agents to pin
     signing_key: Path | None = None
+    #: per-agent request budget: this many a second, bursts of rate_burst; 0 turns it off
+    rate_per_s: float = DEFAULT_RATE_PER_S
+    rate_burst: int = DEFAULT_RATE_BURST
 
 
 class EdgeDaemon:
@@ -398,6 +405,10 @@ class EdgeDaemon:
         self.signer = signer
         self.cache: RegistrationCache[Registration] = RegistrationCache(config.cache_size)
         self.metrics = EdgeMetrics()
+        # Per-agent budget, checked at intake before anything else (edge_server/limits.py).
+        self.limiter: AgentRateLimiter | None = None
+        if config.rate_per_s > 0:
+            self.limiter = AgentRateLimiter(config.rate_per_s, config.rate_burst)
         self._queue: queue.Queue[Task | None] = queue.Queue()
         self._accepting = threading.Event()
         self._stopped = threading.Event()
@@ -527,6 +538,10 @@ class EdgeDaemon:
             agent_id = K.parse_agent_key(str(sample.key_expr), self.config.fleet).agent_id
         except ProtocolError as exc:
             log.warning("ignoring sample on %s: %s", sample.key_expr, exc.message)
+            return
+        if self.limiter is not None and not self.limiter.allow(agent_id):
+            with self.metrics.lock:  # dropped before the copy: a flood costs O(1) each
+                self.metrics.rate_limited += 1
             return
         payload = sample.payload.to_bytes()
         if self.replicas is not None and not self.replicas.admit(kind, agent_id, payload):

@@ -15,11 +15,21 @@ at the same time.
 
 **The agent does not wait out its deadline.** A step of an agent this replica owns but does
 not serve yet (settling) is held and queued once it may be served: it is only late, by at most
-``settle_s``. A step of an agent another replica owns is dropped, but its seq is remembered; if
-this replica takes the agent over it answers that seq with ``UNKNOWN_KEY_SET``, so the agent
-registers with its new replica and retries at once. A registration is accepted as soon as this
-replica is the owner in its current view (an early second ack is harmless: registering is
-idempotent).
+``settle_s``. A step of an agent this replica served until less than ``settle_s`` ago, whose
+owner has just returned, is not left to the owner alone: seeing the owner's token does not mean
+the owner has the step, since a subscriber can see a token a moment before the router routes to
+the subscription declared ahead of it (1 – 2 % of handbacks lost a step that way and cost the
+agent a re-send or its deadline, 5.03 s once in CI; ``heform bench handback``). Such a step is
+answered with the handover error ``UNKNOWN_KEY_SET`` (never a result) ``HANDOVER_GRACE``
+× ``settle_s`` after it arrived: by then the owner, settled, has answered it if it got it, and
+the agent, waiting for another seq, ignores the late error; if the owner never got it, the
+agent registers with the owner and retries instead of waiting out its deadline. (Answering at
+once would pre-empt the owner's answer: the agent's retry lands in the same window, and so
+on.) A step that was queued here before the change is answered at dispatch, at once.
+A step of an agent another replica owns is dropped, but its seq is remembered; if this replica
+takes the agent over it answers that seq with ``UNKNOWN_KEY_SET``, so the agent registers with
+its new replica and retries at once. A registration is accepted as soon as this replica is the
+owner in its current view (an early second ack is harmless: registering is idempotent).
 
     >>> owner = rendezvous_owner({"edge-a", "edge-b"}, "default", 7)
     >>> owner in {"edge-a", "edge-b"}, rendezvous_owner({owner}, "default", 7) == owner
@@ -73,6 +83,9 @@ RECONCILE_TIMEOUT_S: Final[float] = 1.0
 PENDING_MAX_AGE_S: Final[float] = 10.0
 # Agents whose last dropped step is remembered (one seq each): bounded memory under floods.
 MAX_PENDING: Final[int] = 4096
+# A step of an agent just handed back is answered "handover" this many settle_s after it
+# arrived (module docstring): the owner settles within settle_s and answers what it holds.
+HANDOVER_GRACE: Final[float] = 2.0
 # Bytes of held (settling) steps; beyond it a held step keeps only its seq, like a dropped one.
 MAX_HELD_BYTES: Final[int] = 64 * 1024 * 1024
 HANDOVER_TEXT: Final[str] = "this edge replica serves you from now on: register again"
@@ -158,6 +171,7 @@ class _Counters:
     ignored_registers: int = 0
     refused_steps: int = 0
     handovers: int = 0
+    handback_answers: int = 0
     dropped_at_dispatch: int = 0
 
 
@@ -196,6 +210,8 @@ class ReplicaSet:
         self._own_token = False  # our own token, as our liveliness subscriber sees it
         self._scan_at: float | None = now + settle_s
         self._pending: OrderedDict[int, _Pending] = OrderedDict()
+        # steps of agents just handed back: agent → (seq, when to answer "handover")
+        self._handbacks: OrderedDict[int, tuple[int, float]] = OrderedDict()
         self._held_bytes = 0
         self._ever_connected = False
         self.counters = _Counters()
@@ -362,9 +378,11 @@ class ReplicaSet:
             verdict = self._decide_locked(kind, agent_id, self._clock())
         if verdict == "serve":
             return True
-        # Arrived after this replica saw the new owner's token, hence (the router forwards in
-        # order) after the new owner subscribed: it has the step and answers it once settled.
-        self._unserved(kind, agent_id, payload, "drop" if verdict == "refuse" else verdict)
+        # "refuse": ours until a moment ago. It arrived after this replica saw the new owner's
+        # token, but that does not prove the new owner has it: the router may route to its
+        # subscription a moment after the token (tests/test_replica_handback.py). The handover
+        # error goes out once the owner has had time to answer it (module docstring).
+        self._unserved(kind, agent_id, payload, verdict, at_intake=True)
         return False
 
     def serving(self, kind: TaskKind, agent_id: int, payload: bytes) -> bool:
@@ -380,7 +398,15 @@ class ReplicaSet:
         self._unserved(kind, agent_id, payload, verdict)
         return False
 
-    def _unserved(self, kind: TaskKind, agent_id: int, payload: bytes, verdict: Verdict) -> None:
+    def _unserved(
+        self,
+        kind: TaskKind,
+        agent_id: int,
+        payload: bytes,
+        verdict: Verdict,
+        *,
+        at_intake: bool = False,
+    ) -> None:
         """Hold, refuse or drop-and-remember a request this replica does not serve now."""
         with self._lock:
             if kind == "register":
@@ -393,8 +419,19 @@ class ReplicaSet:
                 self.counters.ignored_steps += 1
         if kind == "register":
             return
+        seq = peek_seq(payload)
+        with self._lock:
+            # A newer step of the agent: it has moved on, so the older one needs no answer.
+            old = self._handbacks.get(agent_id)
+            if old is not None and old[0] != seq:
+                del self._handbacks[agent_id]
+            if verdict == "refuse" and at_intake and seq is not None:
+                due = self._clock() + HANDOVER_GRACE * self.settle_s
+                self._handbacks[agent_id] = (seq, due)
+                while len(self._handbacks) > MAX_PENDING:
+                    self._handbacks.popitem(last=False)
+                return
         if verdict == "refuse":
-            seq = peek_seq(payload)
             if seq is not None:
                 self._handover(agent_id, seq)
             return
@@ -473,6 +510,12 @@ class ReplicaSet:
                             self._held_bytes -= len(pending.payload)
                     if settled and now - pending.seen <= PENDING_MAX_AGE_S:
                         answers.append((agent_id, pending))
+            due = [(a, seq) for a, (seq, t) in self._handbacks.items() if now >= t]
+            for agent_id, _ in due:
+                del self._handbacks[agent_id]
+                self.counters.handback_answers += 1
+        for agent_id, seq in due:
+            self._handover(agent_id, seq)  # late and ignored if the owner has answered it
         for agent_id, pending in answers:
             if pending.payload is not None:
                 self._requeue("step", agent_id, pending.payload)  # late by < settle_s, served
@@ -513,6 +556,7 @@ class ReplicaSet:
                 "ignored_registers": c.ignored_registers,
                 "refused_steps": c.refused_steps,
                 "handovers": c.handovers,
+                "handback_answers": c.handback_answers,
                 "dropped_at_dispatch": c.dropped_at_dispatch,
                 "pending": len(self._pending),
             }

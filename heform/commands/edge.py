@@ -20,6 +20,9 @@ DEFAULT_EDGE_ID: Final[str] = "edge-1"
 DEFAULT_WORKERS: Final[int] = 2
 DEFAULT_CACHE_SIZE: Final[int] = 256
 DEFAULT_STATUS_PERIOD_S: Final[float] = 1.0
+# = edge_server.limits.DEFAULT_RATE_PER_S / DEFAULT_RATE_BURST (tests/test_edge_limits.py)
+DEFAULT_RATE_PER_S: Final[float] = 200.0
+DEFAULT_RATE_BURST: Final[int] = 50
 
 log = logging.getLogger("heform.edge")
 
@@ -60,6 +63,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="Ed25519 key that signs every reply (PKCS#8 PEM, 0600; made with PATH.pub if"
         " missing). Default: a fresh key for this run, its public half logged",
     )  # fmt: skip
+    parser.add_argument(
+        "--rate-limit", type=float, default=DEFAULT_RATE_PER_S, metavar="R",
+        help="requests (steps and registrations) per second and agent id; the excess is dropped"
+        f" unanswered and counted as rate_limited (default {DEFAULT_RATE_PER_S:g}; 0: no limit)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--rate-burst", type=int, default=DEFAULT_RATE_BURST, metavar="B",
+        help=f"requests an agent id may send at once above its rate (default {DEFAULT_RATE_BURST})",
+    )  # fmt: skip
     parser.add_argument("--log-level", default="INFO", metavar="LEVEL", help="default INFO")
     add_zenoh_arguments(parser)
 
@@ -88,6 +100,9 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
+    if args.rate_limit < 0 or args.rate_burst < 1:
+        print("heform edge: error: --rate-limit must be >= 0, --rate-burst >= 1", file=sys.stderr)
+        return 2
     config = EdgeConfig(
         fleet=args.fleet,
         edge_id=args.edge_id,
@@ -97,6 +112,8 @@ def run(args: argparse.Namespace) -> int:
         status_period_s=args.status_period,
         metrics_out=args.metrics_out,
         signing_key=args.signing_key,
+        rate_per_s=args.rate_limit,
+        rate_burst=args.rate_burst,
     )
     try:
         signer = (
