@@ -24,6 +24,7 @@ import pytest
 zenoh = pytest.importorskip("zenoh")
 
 from live_fleet import assert_converged, fleet_dir, wait_until  # noqa: E402
+from test_forged_replies import forged_result  # noqa: E402
 
 from agent_client.daemon import eval_keys_to_wire, inputs_to_wire  # noqa: E402
 from agent_client.encrypted import EncryptedAgent  # noqa: E402
@@ -191,11 +192,14 @@ def test_acl_confines_each_agent_and_refuses_strangers(
             ]
             forged = _forged_step(1, FORGED_SEQ)
             mine = _forged_step(2, OWN_SEQ)  # on its own key: allowed (refused by the edge)
+            # A forged result for agent 1 (trivial ciphertexts: any key decrypts them).
+            forged_res = encode(forged_result(decode(forged, StepRequest)))
             t0 = time.monotonic()
             n1 = sum(1 for k in own[1].key_list() if k.endswith("/result"))
             while time.monotonic() - t0 < 10:
                 mallory.put(K.step_key(FLEET, 1), forged)
                 mallory.put(K.step_key(FLEET, 2), mine)
+                mallory.put(K.result_key(FLEET, 1), forged_res)
                 time.sleep(0.05)  # re-send while the routes settle; the outcome is checked below
                 with spy_edge.lock:
                     through = [p for k, p in spy_edge.got if k.endswith("/2/step") and p == mine]
@@ -255,7 +259,7 @@ def test_acl_confines_each_agent_and_refuses_strangers(
     forged_reached = [p for _, p in spy_edge.got if p == forged]
     forged_seqs = [decode(p, ErrorMessage).seq for k, p in own[1].got if k.endswith("/error")]
     # A session's own puts reach its own subscribers inside the process (no router involved).
-    received = [(k, p) for k, p in wide.got if p not in (forged, mine)]
+    received = [(k, p) for k, p in wide.got if p not in (forged, mine, forged_res)]
     foreign_keys = [
         k for k, _ in received
         if "/agent/0/" in k or "/agent/1/" in k or "/robot/0/" in k or "/robot/1/" in k
@@ -263,13 +267,17 @@ def test_acl_confines_each_agent_and_refuses_strangers(
     chimera_got = [k for k, p in chimera_tap.got if p != chimera_step]
     print(
         f"[reliability] ACL: forged steps reaching the edge {len(forged_reached)}, agent 1"
-        f" results seen by agent 1 {results_1} / by agent 2 {len(steal.got)}, agent 2's"
+        f" results seen by agent 1 {results_1} / by agent 2 {len([p for _, p in steal.got if p != forged_res])}, agent 2's"
         f" wildcard saw {len(received)} messages ({len(foreign_keys)} of others), strangers"
         f" refused {refused}, mixed identity received {len(chimera_got)}"
     )
     assert through, "agent 2's own step did not reach the edge: the spy sees nothing"
     assert forged_reached == [] and FORGED_SEQ not in forged_seqs
-    assert results_1 > 20 and steal.got == []
+    # The forged result never reached agent 1: the ACL stops it before any signature check.
+    assert not any(p == forged_res for _, p in own[1].got)
+    assert out["agents"][1]["unauthenticated_replies"] == 0
+    # (mallory's own forged result reaches its own subscriber inside its session)
+    assert results_1 > 20 and [p for _, p in steal.got if p != forged_res] == []
     # A wildcard subscription is not among agent 2's allowed key expressions: denied outright,
     # while its own keys deliver (own[2], with the same credentials).
     assert received == [] and foreign_keys == []
