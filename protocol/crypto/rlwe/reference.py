@@ -71,20 +71,19 @@ def negacyclic_mul_kronecker(a: Sequence[int], b: Sequence[int], q: int) -> Poly
     n = len(a)
     ac = [cmod(v, q) for v in a]
     bc = [cmod(v, q) for v in b]
-    w = (n * q * q).bit_length() + 2
+    w = -(-((n * q * q).bit_length() + 2) // 8) * 8  # whole bytes per slot
+    wb = w // 8
     big_a = sum(v << (w * i) for i, v in enumerate(ac))
     big_b = sum(v << (w * i) for i, v in enumerate(bc))
-    prod = big_a * big_b
-    mask = (1 << w) - 1
-    half = 1 << (w - 1)
-    coeffs = []
-    for _ in range(2 * n - 1):
-        low = prod & mask
-        if low >= half:
-            low -= 1 << w
-        coeffs.append(low)
-        prod = (prod - low) >> w
-    coeffs.append(0)
+    total = 2 * n * wb
+    raw = ((big_a * big_b) % (1 << (8 * total))).to_bytes(total, "little")
+    half, full = 1 << (w - 1), 1 << w
+    coeffs, carry = [], 0
+    for i in range(2 * n):
+        # two's-complement slots: a slot at or above 2^(w−1) is negative and borrows from the next
+        v = int.from_bytes(raw[i * wb : (i + 1) * wb], "little") + carry
+        carry = 1 if v >= half else 0
+        coeffs.append(v - carry * full)
     return [(coeffs[k] - coeffs[k + n]) % q for k in range(n)]
 
 
