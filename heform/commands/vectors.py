@@ -22,7 +22,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         description="Write DIR/vectors.json: parameters, secret key and enc/enc2/add/mult cases.",
     )
     exp.add_argument("dir", metavar="DIR", help="output directory (created if missing)")
-    exp.add_argument("--preset", default="paper", help="preset name, e.g. paper or fast@N16")
+    exp.add_argument(
+        "--preset",
+        default="paper",
+        help="preset name, e.g. paper, fast@N16, or of the ring family rlwe-4096@N16",
+    )
     exp.add_argument("--seed", default="0", help="seed of CryptoRng.from_seed (int or text)")
     exp.add_argument("--enc", type=int, default=4, help="number of enc cases (>= 2)")
     exp.add_argument("--enc2", type=int, default=2, help="number of enc2 cases")
@@ -50,6 +54,10 @@ def _seed(text: str) -> int | str:
 
 
 def _export(args: argparse.Namespace) -> int:
+    from protocol.crypto.rlwe.params import is_ring_preset
+
+    if is_ring_preset(args.preset):
+        return _export_ring(args)
     from protocol.crypto.params import get_preset
     from protocol.crypto.vectors import (
         DEFAULT_MAX_ENTRIES,
@@ -72,11 +80,40 @@ def _export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _export_ring(args: argparse.Namespace) -> int:
+    """The RLWE/RGSW family (protocol.crypto.rlwe.vectors): enc, rgsw, add, extprod cases."""
+    from protocol.crypto.rlwe.params import get_ring_preset
+    from protocol.crypto.rlwe.vectors import DEFAULT_MAX_ENTRIES, export_vectors
+    from protocol.crypto.vectors import write_vectors
+
+    ps = get_ring_preset(args.preset)
+    budget = DEFAULT_MAX_ENTRIES if args.max_entries is None else args.max_entries
+    doc = export_vectors(
+        ps,
+        _seed(args.seed),
+        enc=args.enc,
+        rgsw=args.enc2,
+        add=args.add,
+        extprod=args.mult,
+        max_entries=budget,
+    )
+    path = write_vectors(args.dir, doc)
+    cases = doc["cases"]
+    told = ", ".join(f"{len(cases[k])} {k}" for k in ("enc", "rgsw", "add", "extprod"))
+    print(f"wrote {path}: {ps.name}, seed {args.seed}: {told}")
+    if "omitted" in doc:
+        print(f"note: {doc['omitted']}")
+    print(ps.security_note)
+    return 0
+
+
 def _verify(args: argparse.Namespace) -> int:
+    from protocol.crypto.rlwe import vectors as ring_vectors
     from protocol.crypto.vectors import load_vectors, verify_vectors
 
     doc = load_vectors(args.path)
-    report = verify_vectors(doc)
+    verify = ring_vectors.verify_vectors if ring_vectors.is_ring_document(doc) else verify_vectors
+    report = verify(doc)
     shown = report.checks if args.verbose else report.failures
     for check in shown:
         status = "ok  " if check.ok else "FAIL"
