@@ -12,7 +12,7 @@ if TYPE_CHECKING:
     from protocol.crypto.params import ParamSet
 
 NAME: Final = "params"
-HELP: Final = "list the LWE parameter presets or show one of them"
+HELP: Final = "list the LWE and Ring-LWE/RGSW parameter presets or show one of them"
 
 _EXIT_USAGE: Final = 2
 
@@ -26,7 +26,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="every field of one preset",
         description="Every field of one preset; NAME may be PRESET@N<n> for another key length.",
     )
-    show.add_argument("name", metavar="NAME", help="preset name, e.g. paper, fast, paper@N30")
+    show.add_argument(
+        "name", metavar="NAME", help="preset name, e.g. paper, fast, paper@N30, rlwe-4096"
+    )
     show.add_argument("--json", action="store_true", help="print ParamSet.summary() as JSON")
 
 
@@ -75,12 +77,102 @@ def _list() -> int:
     print()
     print("bits: core-SVP estimate 0.292·β (primal uSVP); HE-std: the HomomorphicEncryption.org")
     print("cost model. Any preset takes another key length as NAME@N<n>, e.g. paper@N30.")
+    print()
+    _list_ring()
+    return 0
+
+
+def _list_ring() -> None:
+    """The Ring-LWE/RGSW family (protocol.crypto.rlwe), both cost models and the HE row."""
+    from protocol.crypto.rlwe.params import RING_PRESETS
+
+    print("Ring-LWE/RGSW family (R_Q = Z_Q[X]/(X^n + 1), RNS primes, no special modulus):")
+    header = ("NAME", "n", "log2 Q", "primes", "t", "B", "d", "secret", "bits", "HE-std", "HE row")
+    rows = [header]
+    flags = []
+    for ps in RING_PRESETS.values():
+        sec = ps.security
+        cap = ps.he_standard_max_log_q
+        rows.append(
+            (
+                ps.name,
+                str(ps.n),
+                f"{ps.log2_q:.1f}",
+                "+".join(f"{math.log2(q):.1f}" for q in ps.primes),
+                f"2^{math.log2(ps.t):g}" if ps.t & (ps.t - 1) == 0 else str(ps.t),
+                f"2^{ps.base_bits}",
+                str(ps.digits),
+                f"{ps.secret} σ={ps.sigma:g}",
+                f"{sec.bits:.1f}",
+                f"{sec.bits_he_standard:.1f}",
+                f"<= {cap}" if cap else "—",
+            )
+        )
+        flags.append("DEMONSTRATION" if ps.demonstration else "")
+    widths = [max(len(r[k]) for r in rows) for k in range(len(header))]
+    numeric = {1, 2, 6, 8, 9}
+    for r, flag in zip(rows, ["FLAGS", *flags], strict=True):
+        cells = [
+            c.rjust(w) if k in numeric else c.ljust(w)
+            for k, (c, w) in enumerate(zip(r, widths, strict=True))
+        ]
+        print("  ".join(cells) + "  " + flag)
+    print()
+    print("bits: core-SVP; HE-std: the HomomorphicEncryption.org model; HE row: the standard's")
+    print("largest log2 Q at 128 bits for this n (ternary secret). NAME@N<n> keeps the primes and")
+    print("gadget at another degree (tests only: flagged DEMONSTRATION).")
+
+
+def _show_ring(name: str, as_json: bool) -> int:
+    from protocol.crypto.rlwe import noise as rn
+    from protocol.crypto.rlwe import wire
+    from protocol.crypto.rlwe.params import get_ring_preset
+
+    ps = get_ring_preset(name)
+    if as_json:
+        print(json.dumps(ps.summary(), indent=2))
+        return 0
+    sec = ps.security
+    chain = rn.law_chain(ps)
+    sizes = wire.sizes(ps)
+    fields: list[tuple[str, object]] = [
+        ("name", ps.name),
+        ("ring", f"Z_Q[X]/(X^{ps.n} + 1)"),
+        ("ring degree n", ps.n),
+        ("RNS primes q_j", ", ".join(str(q) for q in ps.primes)),
+        ("ciphertext modulus Q", ps.Q),
+        ("log2 Q", f"{ps.log2_q:.2f}"),
+        ("plaintext modulus t", ps.t),
+        ("scale Δ = ⌊Q/t⌋", ps.delta),
+        ("gadget base B", f"2^{ps.base_bits}"),
+        ("gadget digits d", ps.digits),
+        ("RGSW rows 2d", ps.rows),
+        ("largest |digit|", ps.digit_max),
+        ("error", f"discrete Gaussian σ = {ps.sigma:g}, cut at {ps.error_max}"),
+        ("secret", ps.secret),
+        ("security (core-SVP)", f"{sec.bits:.1f} bits, β = {sec.beta}, m = {sec.samples}"),
+        ("security (HE-standard model)", f"{sec.bits_he_standard:.1f} bits"),
+        ("HE-standard 128-bit row", f"log2 Q <= {ps.he_standard_max_log_q}"),
+        ("within the HE-standard row", ps.within_he_standard),
+        ("law chain worst-case noise", f"2^{math.log2(max(chain.worst, 1)):.1f}"),
+        ("noise margin below Δ/2", f"{rn.margin_bits(ps, chain):.2f} bits"),
+        ("RLWE bytes (full / seeded)", f"{sizes['rlwe']} / {sizes['rlwe_seeded']}"),
+        ("RGSW bytes (full / seeded)", f"{sizes['rgsw']} / {sizes['rgsw_seeded']}"),
+        ("note", ps.security_note),
+        ("description", ps.description),
+    ]
+    width = max(len(k) for k, _ in fields)
+    for key, value in fields:
+        print(f"{key.ljust(width)}  {value}")
     return 0
 
 
 def _show(name: str, as_json: bool) -> int:
     from protocol.crypto.params import get_preset
+    from protocol.crypto.rlwe.params import is_ring_preset
 
+    if is_ring_preset(name):
+        return _show_ring(name, as_json)
     ps = get_preset(name)
     if as_json:
         print(json.dumps(ps.summary(), indent=2))

@@ -303,4 +303,4 @@ def get_ring_preset(name: str) -> RingParamSet:
 
 def is_ring_preset(name: str) -> bool:
     """True when ``name`` names this family (``rlwe-…``), whether or not it is valid."""
-    return name.split("@")[0] in RING_PRESETS
+    return name.split("@")[0] in RING_PRESETS or name.startswith("rlwe")

@@ -27,7 +27,6 @@ import numpy.typing as npt
 from protocol.crypto.errors import CiphertextShapeError, ModulusRangeError
 from protocol.crypto.rlwe.ciphertext import SEED_BYTES, RgswCiphertext, RlweCiphertext, expand_a
 from protocol.crypto.rlwe.params import RingParamSet
-from protocol.crypto.rlwe.rns import RnsContext
 
 U64 = npt.NDArray[np.uint64]
 
@@ -97,6 +96,8 @@ def rlwe_from_bytes(ps: RingParamSet, data: bytes, seeded: bool) -> RlweCipherte
     buf = memoryview(data)
     if not seeded:
         return RlweCiphertext(ps, np.ascontiguousarray(_read(ps, buf, 2, "RLWE")))
+    from protocol.crypto.rlwe.rns import RnsContext  # the NTT kernels, only for this
+
     b = _read(ps, buf, 1, "RLWE b")[0]
     seed = bytes(buf[8 * ps.k * ps.n :])
     a = RnsContext.of(ps).intt(expand_a(ps, seed, 0))
