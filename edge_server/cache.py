@@ -4,6 +4,11 @@ Nothing here is needed for correctness across restarts: a step naming a key set 
 not hold is answered UNKNOWN_KEY_SET and the agent registers again. Sequence numbers are kept
 per (agent, key set) so that a re-registration with new keys starts a fresh sequence.
 
+Only a served result consumes a seq (docs/protocol.md §2, §7): :meth:`RegistrationCache.check_seq`
+*reserves* a seq while its step is evaluated, :meth:`~RegistrationCache.commit` makes it the
+newest served one once the result is out, and :meth:`~RegistrationCache.release` forgets the
+reservation when the step is refused after all, so a valid retry at that seq is served.
+
     >>> c = RegistrationCache(capacity=2)
     >>> [c.put(k, f"keys-{k[1]}") for k in [(0, "a"), (1, "b"), (2, "c")]]
     [True, True, True]
@@ -11,6 +16,12 @@ per (agent, key set) so that a re-registration with new keys starts a fresh sequ
     (True, 'keys-c', 2)
     >>> c.check_seq((2, "c"), 5), c.check_seq((2, "c"), 5), c.check_seq((2, "c"), 4)
     ('ok', 'duplicate', 'stale')
+    >>> c.release((2, "c"), 5); c.check_seq((2, "c"), 4)
+    'ok'
+    >>> c.commit((2, "c"), 4); c.check_seq((2, "c"), 4), c.put((2, "c"), "new edges")
+    ('duplicate', False)
+    >>> c.get((2, "c")), c.check_seq((2, "c"), 3)
+    ('new edges', 'stale')
 """
 
 from __future__ import annotations
@@ -18,7 +29,7 @@ from __future__ import annotations
 import threading
 from collections import OrderedDict
 from collections.abc import Hashable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Generic, Literal, TypeVar
 
 V = TypeVar("V")
@@ -27,10 +38,18 @@ SeqVerdict = Literal["ok", "duplicate", "stale", "unknown"]
 
 @dataclass
 class _Entry(Generic[V]):
-    """One cached key set and the newest sequence number accepted for it."""
+    """One cached key set, the newest seq served for it and the seqs being evaluated."""
 
     value: V
-    newest_seq: int | None = None
+    newest_seq: int | None = None  # the newest seq answered with a result
+    in_flight: set[int] = field(default_factory=set)  # reserved: being evaluated
+
+    def newest(self) -> int | None:
+        """The newest seq served or being served (None: none yet)."""
+        top = max(self.in_flight, default=None)
+        if self.newest_seq is None:
+            return top
+        return self.newest_seq if top is None else max(top, self.newest_seq)
 
 
 class RegistrationCache(Generic[V]):
@@ -49,12 +68,17 @@ class RegistrationCache(Generic[V]):
             return len(self._items)
 
     def put(self, key: Hashable, value: V) -> bool:
-        """Store (or refresh) ``key``; True if it was new. Evicts the least recently used."""
+        """Store ``key`` (or replace its value); True if it was new. Evicts the LRU entry.
+
+        The same key set again replaces the value (a re-registration may name other edges)
+        and keeps the key set's sequence state.
+        """
         with self._lock:
             entry = self._items.get(key)
             if entry is not None:
+                entry.value = value
                 self._items.move_to_end(key)
-                return False  # same key set again: keep its sequence state (idempotent)
+                return False
             self._items[key] = _Entry(value)
             while len(self._items) > self.capacity:
                 self._items.popitem(last=False)
@@ -71,18 +95,39 @@ class RegistrationCache(Generic[V]):
             return entry.value
 
     def check_seq(self, key: Hashable, seq: int) -> SeqVerdict:
-        """Accept ``seq`` if newer than every accepted one; else 'duplicate' or 'stale'."""
+        """Reserve ``seq`` if newer than every seq served or being served.
+
+        'duplicate' for the newest one (or one being evaluated), 'stale' for an older one. An
+        'ok' must be followed by :meth:`commit` (result sent) or :meth:`release` (refused).
+        """
         with self._lock:
             entry = self._items.get(key)
             if entry is None:
                 return "unknown"
-            if entry.newest_seq is not None:
-                if seq == entry.newest_seq:
-                    return "duplicate"
-                if seq < entry.newest_seq:
-                    return "stale"
-            entry.newest_seq = seq
+            newest = entry.newest()
+            if seq in entry.in_flight or seq == newest:
+                return "duplicate"
+            if newest is not None and seq < newest:
+                return "stale"
+            entry.in_flight.add(seq)
             return "ok"
+
+    def commit(self, key: Hashable, seq: int) -> None:
+        """The reserved ``seq`` was answered with a result: it is consumed."""
+        with self._lock:
+            entry = self._items.get(key)
+            if entry is None:
+                return  # evicted meanwhile: its seq state went with it
+            entry.in_flight.discard(seq)
+            if entry.newest_seq is None or seq > entry.newest_seq:
+                entry.newest_seq = seq
+
+    def release(self, key: Hashable, seq: int) -> None:
+        """The reserved ``seq`` was refused after all: a retry at it may be served."""
+        with self._lock:
+            entry = self._items.get(key)
+            if entry is not None:
+                entry.in_flight.discard(seq)
 
     def agents(self) -> set[int]:
         """Distinct agent ids with at least one cached key set (keys are (agent, key set))."""

@@ -131,29 +131,45 @@ def outputs_to_wire(outputs: list[df.EdgeOutput]) -> tuple[EdgeOutput, ...]:
     )
 
 
-def check_step_against(req: StepRequest, edges: dict[str, bool]) -> None:
-    """The step names exactly the registered edges, estimator inputs only where estimating."""
+def check_step_against(req: StepRequest, edges: dict[str, bool], param_set: str) -> None:
+    """The step fits its registration: blocks of the registered parameter set, exactly the
+    registered edges, estimator inputs exactly on the estimating ones (docs/protocol.md §7).
+
+    These checks come before the seq check, so such a refusal never touches the seq state.
+    """
+
+    def refuse(code: ErrorCode, text: str) -> ProtocolError:
+        return ProtocolError(code, text, seq=req.seq, agent_id=req.agent_id)
+
+    # The decoder has checked that all blocks of the step name one set: the first one tells.
+    named = req.edges[0].z.param_set
+    if named != param_set:
+        raise refuse(
+            ErrorCode.WRONG_PARAM_SET,
+            f"step blocks are of parameter set {named!r}, the key set is of {param_set!r}",
+        )
     labels = [e.edge for e in req.edges]
     if sorted(labels) != sorted(edges):
-        raise ProtocolError(
+        raise refuse(
             ErrorCode.MALFORMED,
             f"step edges {sorted(labels)} differ from the registered {sorted(edges)}",
-            seq=req.seq,
-            agent_id=req.agent_id,
         )
     for e in req.edges:
         if e.estimator is not None and not edges[e.edge]:
-            raise ProtocolError(
+            raise refuse(
                 ErrorCode.MALFORMED,
                 f"estimator inputs on edge {e.edge}, which was registered as not estimating",
-                seq=req.seq,
-                agent_id=req.agent_id,
+            )
+        if e.estimator is None and edges[e.edge]:
+            raise refuse(
+                ErrorCode.MALFORMED,
+                f"no estimator inputs on edge {e.edge}, which was registered as estimating",
             )
 
 
 def compute_result(req: StepRequest, keys: df.EvalKeys, param_set: str, edge_id: str) -> StepResult:
     """The pure edge step: ciphertexts in, result ciphertexts out (no key, no plaintext)."""
-    from edge_server.evaluate import evaluate_step
+    from protocol.evaluate import evaluate_step
 
     ctx = context_for(param_set)
     inputs = inputs_from_wire(req, param_set)
@@ -644,15 +660,19 @@ class EdgeDaemon:
                 f"register for agent {reg.agent_id} published on agent {task.agent_id}'s key",
                 agent_id=task.agent_id,
             )
+        key = (reg.agent_id, reg.key_set_id)
+        old = self.cache.get(key)
+        edges = {e.edge: e.estimating for e in reg.edges}
+        # The same key set again replaces the edges and their estimating flags (the key set id
+        # covers only the keys): an agent whose graph changed goes on with its key set.
         record = Registration(
             agent_id=reg.agent_id,
             key_set_id=reg.key_set_id,
             param_set=reg.param_set,
-            edges={e.edge: e.estimating for e in reg.edges},
+            edges=edges,
             raw=task.payload,
-            keys=eval_keys_from_wire(reg),
+            keys=eval_keys_from_wire(reg) if old is None else old.keys,
         )
-        key = (reg.agent_id, reg.key_set_id)
         new = self.cache.put(key, record)
         with self._known_lock:
             self._known_agents.add(reg.agent_id)
@@ -665,7 +685,7 @@ class EdgeDaemon:
             reg.key_set_id[:12],
             reg.param_set,
             len(reg.edges),
-            "" if new else ", again",
+            "" if new else ", again" if old is None or old.edges == edges else ", new edges",
             f", replacing {dropped} old key set(s)" if dropped else "",
         )
         ack = RegisterAck(
@@ -707,7 +727,7 @@ class EdgeDaemon:
                 seq=req.seq,
                 agent_id=req.agent_id,
             )
-        check_step_against(req, reg.edges)
+        check_step_against(req, reg.edges, reg.param_set)
         verdict = self.cache.check_seq(key, req.seq)
         if verdict == "duplicate":
             raise ProtocolError(
@@ -727,15 +747,22 @@ class EdgeDaemon:
             raise ProtocolError(
                 ErrorCode.UNKNOWN_KEY_SET, "key set evicted: register again", seq=req.seq
             )
-        data = worker.step(reg, req, task.payload)
-        self._publish_reply(
-            K.result_key(self.config.fleet, req.agent_id),
-            data,
-            "result",
-            req.agent_id,
-            req.key_set_id,
-            req.seq,
-        )
+        # The seq is reserved now; only a result sent consumes it (cache.py). A refusal from
+        # here on (OUT_OF_RANGE, INTERNAL) releases it, so a valid retry at it is served.
+        try:
+            data = worker.step(reg, req, task.payload)
+            self._publish_reply(
+                K.result_key(self.config.fleet, req.agent_id),
+                data,
+                "result",
+                req.agent_id,
+                req.key_set_id,
+                req.seq,
+            )
+        except BaseException:
+            self.cache.release(key, req.seq)
+            raise
+        self.cache.commit(key, req.seq)
         service_ms = 1000.0 * (time.perf_counter() - task.received)
         eval_ms = _eval_ms(data)
         with self.metrics.lock:

@@ -255,6 +255,20 @@ def test_cli_no_edge(router: str) -> None:
     done = subprocess.run(argv, capture_output=True, text=True, timeout=CLI_S, check=False)
     assert done.returncode == 1, done.stderr
     assert "edge_alive" in done.stdout and f"0/{len(CASE_NAMES)} cases passed" in done.stdout
+    assert "(fleet 'nobody-" in done.stdout, done.stdout
+
+
+def test_no_edge_names_the_fleet_and_the_live_edges(
+    session: zenoh.Session, thread_edge: Edge
+) -> None:
+    """On a fleet nobody serves, edge_alive says which fleet it tried and which edges are up."""
+    fleet = f"nobody-{uuid.uuid4().hex[:8]}"
+    results = run_suite(session, SuiteConfig(fleet=fleet, timeout_s=0.5), cases=["register"])
+    alive, register = results
+    assert not alive.passed and f"(fleet {fleet!r})" in alive.detail, alive.detail
+    assert f"edge-thread on fleet {thread_edge.fleet!r}" in alive.detail, alive.detail
+    assert "(run with --fleet conf-" in alive.detail, alive.detail
+    assert register.detail == f"not run: no live edge on fleet {fleet!r}"
 
 
 class LyingEdge:

@@ -477,7 +477,8 @@ class Generator:
     def _seq_verdict(self, agent: int, seq: int, accepted: str) -> frozenset[str]:
         newest = self.newest[agent]
         if newest is None or seq > newest:
-            self.newest[agent] = seq
+            if accepted == "result":  # only a served result consumes a seq (protocol.md §7)
+                self.newest[agent] = seq
             return frozenset({accepted})
         return frozenset({"DUPLICATE_SEQ" if seq == newest else "STALE_SEQ"})
 

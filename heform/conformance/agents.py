@@ -199,6 +199,43 @@ class SuiteAgent:
             )
             raise ResultMismatch(f"{what}: {exc}") from None
 
+    def verify_gradients(
+        self, step: PreparedStep, result: StepResult, estimating: dict[str, bool]
+    ) -> None:
+        """Check a result for a subset of the step's edges (a re-registration with other edges).
+
+        The result must name exactly the edges of ``estimating`` (wire label → estimating as
+        registered), carry compensation/xi_next exactly on the estimating ones, and every
+        gradient must decrypt to the exact product. The agent's state does not advance.
+        """
+        if result.agent_id != self.agent_id or result.seq != step.seq:
+            raise ResultMismatch(
+                f"result for agent {result.agent_id} seq {result.seq}, the step was agent "
+                f"{self.agent_id} seq {step.seq}"
+            )
+        labels = sorted(o.edge for o in result.edges)
+        if labels != sorted(estimating):
+            raise ResultMismatch(f"result edges {labels}, the step had {sorted(estimating)}")
+        expect = {self._to_wire[pe.label]: pe.expect_grad for pe in step.private.edges}
+        for o in result.edges:
+            est = estimating[o.edge]
+            if (o.compensation is not None) != est or (o.xi_next is not None) != est:
+                raise ResultMismatch(
+                    f"edge {o.edge}: compensation/xi_next must be "
+                    f"{'blocks' if est else 'nil'} (registered estimating={est})"
+                )
+            try:
+                ct = self._enc(o.gradient, (2,))
+            except ProtocolError as exc:
+                raise ResultMismatch(f"edge {o.edge}: {exc.code.value}: {exc.message}") from None
+            # The suite's own key: the test agent decrypts what it encrypted.
+            got = [int(v) for v in self.enc.ctx.dec(self.enc._sk, ct)]
+            if got != [int(v) for v in expect[o.edge]]:
+                raise ResultMismatch(
+                    f"edge {o.edge}: gradient decrypts to {got}, the exact product is "
+                    f"{[int(v) for v in expect[o.edge]]}"
+                )
+
     def _enc(self, block: Any, shape: tuple[int, ...]) -> Any:
         return ciphertext_from_block(block, self.param_set, "enc", shape)
 

@@ -134,9 +134,13 @@ class CaseContext:
         self.link.publish(K.agent_key(self.link.fleet, agent_id, channel), data)
 
     # -- registration --------------------------------------------------------------------------
-    def register(self, agent: SuiteAgent) -> RegisterAck:
-        """Register (re-sending a lost Register); the ack must name the agent and key set."""
+    def register(self, agent: SuiteAgent, payload: bytes | None = None) -> RegisterAck:
+        """Register (re-sending a lost Register); the ack must name the agent and key set.
+
+        ``payload`` replaces the agent's own Register (the same key set with other edges).
+        """
         inbox = self.link.inbox(agent.agent_id)
+        data = agent.register_payload if payload is None else payload
         deadline = time.monotonic() + self.timeout
 
         def match(r: Reply) -> bool:
@@ -147,7 +151,7 @@ class CaseContext:
             return r.channel == "error" and (m is None or getattr(m, "seq", None) is None)
 
         while True:
-            self.publish(agent.agent_id, "register", agent.register_payload)
+            self.publish(agent.agent_id, "register", data)
             wait = min(REGISTER_RETRY_S, max(0.0, deadline - time.monotonic()))
             reply = inbox.wait(match, wait)
             if reply is not None:
@@ -223,6 +227,27 @@ class CaseContext:
         prepared = self.step(agent, seq)
         self.expect_result(agent, prepared)
         return prepared
+
+    def served_at_same_seq(self, agent: SuiteAgent, prepared: PreparedStep) -> str:
+        """The valid step at a refused request's seq is served: a refusal consumes no seq."""
+        self.publish(agent.agent_id, "step", prepared.payload)
+        reply = self.answer(agent.agent_id, prepared.seq)
+        msg = reply.message
+        if isinstance(msg, ErrorMessage) and msg.code in (
+            ErrorCode.DUPLICATE_SEQ,
+            ErrorCode.STALE_SEQ,
+        ):
+            raise CaseFailure(
+                f"the refusal consumed seq {prepared.seq}: the valid step at that seq then got "
+                f"{reply.describe()}"
+            )
+        require(isinstance(msg, StepResult), f"valid retry refused: {reply.describe()}")
+        assert isinstance(msg, StepResult)
+        try:
+            agent.verify(prepared, msg)
+        except ResultMismatch as exc:
+            raise CaseFailure(f"result of seq {prepared.seq}: {exc}") from None
+        return f"then the valid step at seq {prepared.seq} served (seq not consumed)"
 
     def healthy(self, agent: SuiteAgent) -> str:
         """The edge still serves a valid step of ``agent`` (its next seq)."""
@@ -362,6 +387,82 @@ def case_new_key_set(ctx: CaseContext) -> str:
     )
 
 
+def _register_edges(a: SuiteAgent, estimating: dict[str, bool]) -> bytes:
+    """The agent's Register (same key set) naming only ``estimating``'s edges, with its flags."""
+    reg = as_map(a.register_payload)
+    reg["edges"] = [{"edge": lab, "estimating": est} for lab, est in estimating.items()]
+    return pack(reg)
+
+
+def _step_edges(
+    p: PreparedStep, keep: set[str], nil_estimator: frozenset[str] = frozenset()
+) -> bytes:
+    """The valid step ``p`` with only the edges in ``keep``, estimator nil on ``nil_estimator``."""
+    m = as_map(p.payload)
+    m["edges"] = [e for e in m["edges"] if e["edge"] in keep]
+    for e in m["edges"]:
+        if e["edge"] in nil_estimator:
+            e["estimator"] = None
+    return pack(m)
+
+
+def _expect_partial(
+    ctx: CaseContext, a: SuiteAgent, p: PreparedStep, estimating: dict[str, bool]
+) -> StepResult:
+    """The result of a step with the edges of ``estimating`` only; gradients decrypt exactly."""
+    reply = ctx.answer(a.agent_id, p.seq)
+    msg = reply.message
+    require(isinstance(msg, StepResult), f"step seq {p.seq} refused: {reply.describe()}")
+    assert isinstance(msg, StepResult)
+    try:
+        a.verify_gradients(p, msg, estimating)
+    except ResultMismatch as exc:
+        raise CaseFailure(f"result of seq {p.seq}: {exc}") from None
+    return msg
+
+
+def case_reregister_edges(ctx: CaseContext) -> str:
+    """The same key set registered again with other edges: the new edges are the agent's."""
+    a = ctx.new_agent()
+    ctx.register(a)
+    ctx.serve(a)
+    fixed = {lab: est for lab, est in a.estimating.items() if not est}  # the head-side edge
+    ctx.register(a, _register_edges(a, fixed))
+    fewer = a.prepare()
+    ctx.publish(a.agent_id, "step", _step_edges(fewer, set(fixed)))
+    _expect_partial(ctx, a, fewer, fixed)
+    full = a.prepare()
+    ctx.publish(a.agent_id, "step", full.payload)
+    err = ctx.expect_error(a.agent_id, ErrorCode.MALFORMED, full.seq)
+    ctx.register(a)
+    return (
+        f"re-registered with {sorted(fixed)}: a step with those edges served, one with the old "
+        f"edges {err.code.value}; registered back, {ctx.served_at_same_seq(a, full)}"
+    )
+
+
+def case_reregister_estimating(ctx: CaseContext) -> str:
+    """The same key set registered again with other estimating flags: the new flags hold."""
+    a = ctx.new_agent()
+    ctx.register(a)
+    ctx.serve(a)
+    flags = dict.fromkeys(a.estimating, False)
+    ctx.register(a, _register_edges(a, flags))
+    full = a.prepare()
+    ctx.publish(a.agent_id, "step", full.payload)
+    err = ctx.expect_error(a.agent_id, ErrorCode.MALFORMED, full.seq)
+    plain = a.prepare()
+    was = {lab for lab, est in a.estimating.items() if est}
+    ctx.publish(a.agent_id, "step", _step_edges(plain, set(a.estimating), frozenset(was)))
+    _expect_partial(ctx, a, plain, flags)
+    ctx.register(a)
+    return (
+        f"re-registered with no estimating edge: estimator inputs on {sorted(was)} "
+        f"{err.code.value}, nil ones served with nil compensation; registered back, "
+        f"{ctx.healthy(a)}"
+    )
+
+
 # -- valid steps --------------------------------------------------------------------------
 
 
@@ -436,6 +537,52 @@ def case_stale_seq(ctx: CaseContext) -> str:
     return f"seq 3, 10 served; 5, 5 again and 3 again STALE_SEQ; {ctx.healthy(a)}"
 
 
+def case_refusal_answered_per_request(ctx: CaseContext) -> str:
+    """A refused request sent twice is refused twice; only the result consumes the seq."""
+    ring = context_for(ctx.config.param_set).ring
+    q, width = ring.q, ring.width
+    a = ctx.new_agent()
+    ctx.register(a)
+    prepared = a.prepare()
+    m = as_map(prepared.payload)
+    if q < 1 << (8 * width):  # an entry equal to q: OUT_OF_RANGE, found after the seq check
+        e = m["edges"][0]["e"]
+        e["data"] = q.to_bytes(width, "little") + e["data"][width:]
+        code = ErrorCode.OUT_OF_RANGE
+    else:
+        m["edges"][0]["e"]["data"] = m["edges"][0]["e"]["data"][:-width]
+        code = ErrorCode.BAD_SHAPE
+    bad = pack(m)
+    for _ in range(2):
+        ctx.publish(a.agent_id, "step", bad)
+        ctx.expect_error(a.agent_id, code, prepared.seq)
+    served = ctx.served_at_same_seq(a, prepared)
+    ctx.publish(a.agent_id, "step", prepared.payload)
+    ctx.expect_error(a.agent_id, ErrorCode.DUPLICATE_SEQ, prepared.seq)
+    return f"{code.value} twice for seq {prepared.seq}; {served}; then DUPLICATE_SEQ"
+
+
+def case_estimator_missing(ctx: CaseContext) -> str:
+    """A nil estimator on an edge registered as estimating → MALFORMED."""
+
+    def edit(m: dict, a: SuiteAgent) -> None:
+        edge = next(e for e in m["edges"] if a.estimating[e["edge"]])
+        edge["estimator"] = None
+
+    return _refused(ctx, _edit(edit), ErrorCode.MALFORMED)
+
+
+def case_estimator_extra(ctx: CaseContext) -> str:
+    """Estimator inputs on an edge registered as not estimating → MALFORMED."""
+
+    def edit(m: dict, a: SuiteAgent) -> None:
+        donor = next(e for e in m["edges"] if a.estimating[e["edge"]])
+        edge = next(e for e in m["edges"] if not a.estimating[e["edge"]])
+        edge["estimator"] = donor["estimator"]
+
+    return _refused(ctx, _edit(edit), ErrorCode.MALFORMED)
+
+
 # -- error classes -------------------------------------------------------------------------------
 
 
@@ -448,14 +595,17 @@ def _refused(
     channel: Literal["register", "step"] = "step",
     timeout_s: float | None = None,
 ) -> str:
-    """Register, publish the bytes ``data`` makes of a valid step, expect ``code``, then heal."""
+    """Register, publish the bytes ``data`` makes of a valid step, expect ``code``, then check
+    that the valid step at the same seq is served (no refusal consumes a seq, §7)."""
     a = ctx.new_agent()
     ctx.register(a)
     prepared = a.prepare()
     ctx.publish(a.agent_id, channel, data(a, prepared))
     err = ctx.expect_error(a.agent_id, code, prepared.seq, rule, timeout_s=timeout_s)
     seq = "nil" if err.seq is None else str(err.seq)
-    return f"{err.code.value} (seq {seq}): {err.message[:80]!r}; {ctx.healthy(a)}"
+    return (
+        f"{err.code.value} (seq {seq}): {err.message[:80]!r}; {ctx.served_at_same_seq(a, prepared)}"
+    )
 
 
 def _edit(edit: Callable[[dict, SuiteAgent], None]) -> Callable[[SuiteAgent, PreparedStep], bytes]:
@@ -504,7 +654,10 @@ def case_unknown_agent(ctx: CaseContext) -> str:
     prepared = ctx.step(a)
     err = ctx.expect_error(a.agent_id, ErrorCode.UNKNOWN_AGENT, prepared.seq)
     ctx.register(a)
-    return f"{err.code.value} for agent {a.agent_id}; registered, {ctx.healthy(a)}"
+    return (
+        f"{err.code.value} for agent {a.agent_id}; registered, "
+        f"{ctx.served_at_same_seq(a, prepared)}"
+    )
 
 
 def _other_param_set(name: str) -> str:
@@ -516,13 +669,12 @@ def case_wrong_param_set(ctx: CaseContext) -> str:
     a = ctx.new_agent()
     ctx.register(a)
     other = SuiteAgent(a.agent_id, _other_param_set(a.param_set))
-    seq = a.next_seq
-    a.next_seq += 1
-    req = other.prepare(seq).request.model_copy(update={"key_set_id": a.key_set_id})
+    prepared = a.prepare()
+    req = other.prepare(prepared.seq).request.model_copy(update={"key_set_id": a.key_set_id})
     ctx.publish(a.agent_id, "step", encode(req))
-    err = ctx.expect_error(a.agent_id, ErrorCode.WRONG_PARAM_SET, seq)
+    err = ctx.expect_error(a.agent_id, ErrorCode.WRONG_PARAM_SET, prepared.seq)
     return f"{err.code.value} for {other.param_set} blocks on a {a.param_set} key set; " + (
-        ctx.healthy(a)
+        ctx.served_at_same_seq(a, prepared)
     )
 
 
@@ -739,8 +891,11 @@ CASES: Final[dict[str, Case]] = {
     "step_refresh": case_step_refresh,
     "concurrent_agents": case_concurrent_agents,
     "new_key_set": case_new_key_set,
+    "reregister_edges": case_reregister_edges,
+    "reregister_estimating": case_reregister_estimating,
     "duplicate_seq": case_duplicate_seq,
     "stale_seq": case_stale_seq,
+    "refusal_answered_per_request": case_refusal_answered_per_request,
     "malformed_msgpack": case_malformed_msgpack,
     "malformed_trailing_bytes": case_malformed_trailing_bytes,
     "unsupported_version": case_unsupported_version,
@@ -756,6 +911,8 @@ CASES: Final[dict[str, Case]] = {
     "bad_type_field": case_bad_type_field,
     "missing_field": case_missing_field,
     "missing_nil_field": case_missing_nil_field,
+    "estimator_missing": case_estimator_missing,
+    "estimator_extra": case_estimator_extra,
     "agent_id_mismatch_step": case_agent_id_mismatch_step,
     "agent_id_mismatch_register": case_agent_id_mismatch_register,
     "replies_signed": case_replies_signed,

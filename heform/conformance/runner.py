@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING, Final
 
 from heform.conformance.cases import CASES, CaseContext, CaseFailure, SuiteConfig
 from heform.conformance.client import SuiteLink
+from protocol import keys as K
 
 if TYPE_CHECKING:
     import zenoh
@@ -64,9 +65,9 @@ def run_suite(
         edges = link.edges.wait_alive(config.timeout_s)
         seconds = time.monotonic() - t0
         if not edges:
-            record(CaseResult("edge_alive", False, _no_edge(config), seconds))
+            record(CaseResult("edge_alive", False, _no_edge(config, session), seconds))
             for name in selected:
-                record(CaseResult(name, False, "not run: no live edge"))
+                record(CaseResult(name, False, f"not run: no live edge on fleet {config.fleet!r}"))
             return results
         note = "" if len(edges) == 1 else " (the contract allows one edge per fleet at a time)"
         record(CaseResult("edge_alive", True, f"liveliness token of {', '.join(edges)}{note}"))
@@ -78,10 +79,38 @@ def run_suite(
     return results
 
 
-def _no_edge(config: SuiteConfig) -> str:
-    return (
-        f"no liveliness token on heform/{config.fleet}/edge/*/alive within {config.timeout_s:g} s"
+def _no_edge(config: SuiteConfig, session: zenoh.Session) -> str:
+    """Which fleet was tried, and which edges the router knows on any fleet (a hint)."""
+    text = (
+        f"no liveliness token on heform/{config.fleet}/edge/*/alive within "
+        f"{config.timeout_s:g} s (fleet {config.fleet!r})"
     )
+    others = alive_edges(session)
+    if not others:
+        return text + "; no edge is alive on this router on any fleet"
+    fleets = sorted({fleet for fleet, _ in others})
+    listed = ", ".join(f"{edge} on fleet {fleet!r}" for fleet, edge in others[:8])
+    return (
+        f"{text}; alive on this router: {listed}"
+        f"{' …' if len(others) > 8 else ''} (run with --fleet {fleets[0]}, or start the edge "
+        f"with --fleet {config.fleet})"
+    )
+
+
+def alive_edges(session: zenoh.Session, timeout_s: float = 1.0) -> list[tuple[str, str]]:
+    """(fleet, edge_id) of every edge token on the router: a liveliness query on
+    ``heform/*/edge/*/alive`` (empty if the query fails)."""
+    found: set[tuple[str, str]] = set()
+    try:
+        for reply in session.liveliness().get(f"{K.PREFIX}/*/edge/*/alive", timeout=timeout_s):
+            if reply.ok is None:
+                continue
+            parts = str(reply.ok.key_expr).split("/")
+            if len(parts) == 5 and parts[2] == "edge" and parts[4] == "alive":
+                found.add((parts[1], parts[3]))
+    except Exception as exc:  # a hint only: the verdict stands without it
+        log.debug("liveliness query failed: %s", exc)
+    return sorted(found)
 
 
 def _run_case(name: str, case: Callable[[CaseContext], str], ctx: CaseContext) -> CaseResult:
