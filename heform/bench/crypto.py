@@ -44,6 +44,8 @@ HELP: Final = (
 FULL_N: Final = (10, 30, 60, 90, 120, 256, 512, 1024)
 QUICK_N: Final = (10, 30)
 FAMILIES: Final = ("paper", "fast")
+#: the Ring-LWE/RGSW family (heform.bench._ring), run when named in --family
+RING_FAMILY: Final = "rlwe"
 OPS: Final = ("enc", "enc2", "enc2_pooled", "add_mR", "dec", "mult", "mult_cold")
 #: seconds of repeated samples per row for the fast path and for the reference
 OURS_BUDGET: Final = 10.0
@@ -100,7 +102,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--n", type=int, nargs="+", default=None, metavar="N", help=f"key lengths {FULL_N}"
     )
     parser.add_argument(
-        "--family", choices=FAMILIES, nargs="+", default=None, help="preset families (both)"
+        "--family",
+        choices=(*FAMILIES, RING_FAMILY),
+        nargs="+",
+        default=None,
+        help="preset families (default: paper and fast; rlwe: the Ring-LWE/RGSW presets)",
     )
     parser.add_argument(
         "--deadline",
@@ -293,14 +299,15 @@ def _bench_family_n(
     """Every op of one preset at one key length."""
     import numpy as np
 
-    from protocol.crypto.lwe import Context, Enc2Ciphertext
+    from protocol.crypto.lwe import Enc2Ciphertext
     from protocol.crypto.params import get_preset
     from protocol.crypto.pool import ZeroPool
     from protocol.crypto.reference import Reference, cmod
     from protocol.crypto.rng import CryptoRng
+    from protocol.crypto.secret import SecretContext
 
     ps = get_preset(preset_name(family, n))
-    ctx = Context(ps)
+    ctx = SecretContext(ps)
     q = ps.q
     rng = CryptoRng()
     sk = ctx.keygen(rng)
@@ -603,9 +610,16 @@ def run(args: argparse.Namespace) -> int:
     samples = args.samples or (3 if args.quick else 15)
     deadline = args.deadline or (5.0 if args.quick else 60.0)
     families = tuple(args.family) if args.family else FAMILIES
-    eclib = None if args.no_eclib else _load_eclib()
-    progress = _Progress(len(families) * len(ns) * len(OPS))
-    if eclib is None and not args.no_eclib:
+    ring = RING_FAMILY in families
+    families = tuple(f for f in families if f != RING_FAMILY)
+    eclib = None if args.no_eclib or not families else _load_eclib()
+    from heform.bench import _ring
+
+    ring_presets = _ring_presets()
+    progress = _Progress(
+        len(families) * len(ns) * len(OPS) + (len(ring_presets) * len(_ring.OPS) if ring else 0)
+    )
+    if eclib is None and not args.no_eclib and families:
         progress.say("eclib is not installed: its column stays empty")
     if late:
         progress.say(late)
@@ -616,9 +630,25 @@ def run(args: argparse.Namespace) -> int:
             rows += _bench_family_n(
                 family, n, max(1, samples), deadline, ref_pred, ec_pred, eclib, progress
             )
+    figures: list[dict[str, Any]] = []
+    if ring:
+        ring_rows, figures = _ring.bench_ring(
+            ring_presets, max(1, samples), OURS_BUDGET, Row, progress
+        )
+        rows += ring_rows
     if args.json:
         json.dump([asdict(r) for r in rows], sys.stdout, indent=1)
         print()
     else:
         print(_table(rows, _environment()))
+        if figures:
+            print()
+            print(_ring.figures_table(figures))
     return 0 if all(r.agrees is not False for r in rows) else 1
+
+
+def _ring_presets() -> tuple[str, ...]:
+    """The family's presets, measured side by side."""
+    from protocol.crypto.rlwe.params import RING_PRESETS
+
+    return tuple(RING_PRESETS)

@@ -31,6 +31,7 @@ import numpy as np
 import numpy.typing as npt
 
 from protocol.crypto.errors import PlaintextRangeError
+from protocol.crypto.rlwe import ntt
 from protocol.crypto.rlwe.ciphertext import (
     SEED_BYTES,
     RgswCiphertext,
@@ -112,10 +113,10 @@ def enc(
         seed = None
         a_hat = uniform_ntt(ps, rng, 1)[0]
     e = _gaussian(ps, rng, ps.n) if error is None else np.asarray(error, dtype=np.int64)
-    plain = e.astype(object)
-    for i, v in enumerate(values):
-        plain[i] += ps.delta * v
-    pt = ctx.from_ints(list(plain))
+    pt = ctx.from_small(e)
+    for i, v in enumerate(values):  # Δ·m_i on the message coefficients only
+        for j, q in enumerate(ps.primes):
+            pt[j, i] = (int(pt[j, i]) + ps.delta * v) % q
     a = ctx.intt(a_hat)
     a_s = ctx.intt(ctx.mulmod(a_hat, sk.s_hat))
     b = ctx.sub(pt, a_s)
@@ -187,10 +188,10 @@ def rgsw_zero(sk: RingSecretKey, rng: CryptoRng | None = None) -> RgswZero:
     for r in range(d):
         a_hat[r] = expand_a(ps, seed, r)
     a_hat[d:] = uniform_ntt(ps, rng, d)
-    e_hat = ctx.ntt(ctx.from_small(_gaussian(ps, rng, ps.rows * ps.n).reshape(ps.rows, ps.n)))
-    b_hat = ctx.sub(e_hat, ctx.mulmod(a_hat, sk.s_hat))
+    e_hat = ctx.from_small(_gaussian(ps, rng, ps.rows * ps.n).reshape(ps.rows, ps.n))
+    ntt.forward(e_hat, ctx.tables)
     data = np.empty((ps.rows, 2, ps.k, ps.n), dtype=np.uint64)
-    data[:, 0] = b_hat
+    data[:, 0] = ctx.sub_mul(e_hat, a_hat, sk.s_hat)
     data[:, 1] = a_hat
     return RgswZero(data, seed)
 
@@ -205,13 +206,7 @@ def gadget_constants(ps: RingParamSet, m: int) -> U64:
 
 def add_gadget(ps: RingParamSet, z: U64, m: int) -> U64:
     """Z + m·G in place on the NTT-domain data of Z (returns it)."""
-    d = ps.digits
-    q = np.array(ps.primes, dtype=np.uint64)[:, None]
-    g = gadget_constants(ps, m)[:, :, None]  # (d, k, 1)
-    for part, rows in ((0, slice(0, d)), (1, slice(d, 2 * d))):
-        s = z[rows, part] + g
-        np.subtract(s, q, out=s, where=s >= q)
-        z[rows, part] = s
+    RnsContext.of(ps).add_gadget(z, gadget_constants(ps, m))
     return z
 
 

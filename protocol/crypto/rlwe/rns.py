@@ -232,6 +232,86 @@ def mulmod_kernel(
                 o[s] = v
 
 
+@_jit
+def from_small_kernel(v: Any, q: Any, out: Any) -> None:  # pragma: no cover - compiled
+    """out[r, j, s] = v[r, s] mod q_j for small signed v (|v| < every q_j)."""
+    rows, n = v.shape
+    for r in range(rows):
+        for j in range(q.shape[0]):
+            qj = q[j]
+            o = out[r, j]
+            vr = v[r]
+            for s in range(n):
+                x = vr[s]
+                o[s] = np.uint64(x) if x >= 0 else qj - np.uint64(-x)
+
+
+@_jit
+def addsub_kernel(x: Any, y: Any, q: Any, subtract: bool, out: Any) -> None:  # pragma: no cover
+    """out = x ± y mod q_j over (R, k, n)."""
+    rows, k, n = x.shape
+    for r in range(rows):
+        for j in range(k):
+            qj = q[j]
+            xr = x[r, j]
+            yr = y[r, j]
+            o = out[r, j]
+            for s in range(n):
+                a = xr[s]
+                b = yr[s]
+                if subtract:
+                    o[s] = a - b if a >= b else a + (qj - b)
+                else:
+                    t = a + b
+                    o[s] = t - qj if t >= qj else t
+
+
+@_jit
+def sub_mul_kernel(
+    e: Any, a: Any, s_hat: Any, q: Any, r64: Any, r64_s: Any, one_s: Any, out: Any
+) -> None:  # pragma: no cover - compiled
+    """out[r] = e[r] − a[r] ⊙ s_hat mod q_j over (R, k, n): RLWE b parts in the NTT domain."""
+    rows, k, n = a.shape
+    for r in range(rows):
+        for j in range(k):
+            qj = q[j]
+            ar = a[r, j]
+            er = e[r, j]
+            sr = s_hat[j]
+            o = out[r, j]
+            for s in range(n):
+                x = ar[s]
+                y = sr[s]
+                h = mulhi(x, y)
+                lw = x * y
+                a1 = r64[j] * h - mulhi(r64_s[j], h) * qj
+                a2 = lw - mulhi(one_s[j], lw) * qj
+                v = a1 + a2
+                if v >= qj + qj:
+                    v -= qj + qj
+                if v >= qj:
+                    v -= qj
+                ev = er[s]
+                o[s] = ev - v if ev >= v else ev + (qj - v)
+
+
+@_jit
+def add_const_kernel(z: Any, consts: Any, q: Any, d: int) -> None:  # pragma: no cover
+    """In place on RGSW data z (2d, 2, k, n): row i's b and row d+i's a get consts[i, j]."""
+    k = z.shape[2]
+    n = z.shape[3]
+    for i in range(d):
+        for part in range(2):
+            row = i if part == 0 else d + i
+            for j in range(k):
+                c = consts[i, j]
+                qj = q[j]
+                zr = z[row, part, j]
+                for s in range(n):
+                    t = zr[s] + c
+                    zr[s] = t - qj if t >= qj else t
+
+
 class RnsContext:
     """Constants and operations of one parameter set's RNS representation."""
 
@@ -266,10 +346,11 @@ class RnsContext:
 
     # -- conversions ---------------------------------------------------------------------
     def from_small(self, v: I64) -> U64:
-        """Signed small integers (..., n) -> residues (..., k, n)."""
-        v = np.asarray(v, dtype=np.int64)
-        out = v[..., None, :] % self._q_i64[:, None]
-        return np.ascontiguousarray(out.astype(np.uint64))
+        """Signed small integers (..., n) -> residues (..., k, n) (|v| below every prime)."""
+        v = np.ascontiguousarray(v, dtype=np.int64)
+        out = np.empty((*v.shape[:-1], self.k, self.n), dtype=np.uint64)
+        from_small_kernel(v.reshape(-1, self.n), self.q, out.reshape(-1, self.k, self.n))
+        return out
 
     def from_ints(self, values: list[int]) -> U64:
         """Python ints (any sign, length n) -> residues (k, n)."""
@@ -287,14 +368,31 @@ class RnsContext:
         return np.array([int(value) % q for q in self.params.primes], dtype=np.uint64)
 
     # -- arithmetic ---------------------------------------------------------------------
+    def _addsub(self, x: U64, y: U64, subtract: bool) -> U64:
+        x = np.ascontiguousarray(x, dtype=np.uint64)
+        y = np.ascontiguousarray(np.broadcast_to(y, x.shape), dtype=np.uint64)
+        out = np.empty_like(x)
+        shape = (-1, self.k, self.n)
+        addsub_kernel(x.reshape(shape), y.reshape(shape), self.q, subtract, out.reshape(shape))
+        return out
+
     def add(self, x: U64, y: U64) -> U64:
         """(x + y) mod q_j, slot-wise (either domain)."""
-        s = x + y
-        return np.where(s >= self.q[:, None], s - self.q[:, None], s)
+        return self._addsub(x, y, False)
 
     def sub(self, x: U64, y: U64) -> U64:
         """(x − y) mod q_j."""
-        return np.where(x >= y, x - y, x + (self.q[:, None] - y))
+        return self._addsub(x, y, True)
+
+    def sub_mul(self, e: U64, a: U64, s_hat: U64) -> U64:
+        """e − a ⊙ s_hat mod q_j for (R, k, n) batches (NTT domain): RLWE b = e − a·s."""
+        out = np.empty_like(a)
+        sub_mul_kernel(e, a, s_hat, self.q, self.r64, self.r64_s, self.one_s, out)
+        return out
+
+    def add_gadget(self, z: U64, consts: U64) -> None:
+        """In place: consts[i, j] onto row i's b and row d + i's a of RGSW data z."""
+        add_const_kernel(z, consts, self.q, self.params.digits)
 
     def neg(self, x: U64) -> U64:
         """(−x) mod q_j."""
