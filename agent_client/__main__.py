@@ -2,18 +2,12 @@
 
 from __future__ import annotations
 
-import argparse
 import sys
 
-from heform.commands import agent
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Parse the agent flags and run the agent daemon."""
-    parser = argparse.ArgumentParser(prog="python -m agent_client", description=agent.HELP)
-    agent.add_arguments(parser)
-    return agent.run(parser.parse_args(argv))
-
+from runtime.process import limit_blas_threads
 
 if __name__ == "__main__":
+    limit_blas_threads()  # before numpy loads its BLAS (runtime/process.py)
+    from agent_client.cli import main
+
     sys.exit(main())

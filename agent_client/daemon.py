@@ -64,8 +64,8 @@ from protocol.wire import (
 if TYPE_CHECKING:
     import zenoh
 
-    from heform.rerun_sink import RerunSink
     from protocol.control.scenario import Scenario
+    from runtime.rerun_sink import RerunSink
 
 log = logging.getLogger("heform.agent")
 

@@ -2,18 +2,12 @@
 
 from __future__ import annotations
 
-import argparse
 import sys
 
-from heform.commands import edge
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Parse the edge flags and run the edge daemon."""
-    parser = argparse.ArgumentParser(prog="python -m edge_server", description=edge.HELP)
-    edge.add_arguments(parser)
-    return edge.run(parser.parse_args(argv))
-
+from runtime.process import limit_blas_threads
 
 if __name__ == "__main__":
+    limit_blas_threads()  # before numpy loads its BLAS (runtime/process.py)
+    from edge_server.cli import main
+
     sys.exit(main())

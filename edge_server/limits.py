@@ -66,11 +66,11 @@ def cap_malloc_arenas(arenas: int = MALLOC_ARENAS) -> bool:
     """Limit glibc's malloc arenas (call before zenoh starts its threads); False elsewhere.
 
     The edge deliberately does not keep freed buffers in its heap as agents do
-    (``heform/malloc.py``): it made a 26 MB N = 120 step cheaper (p99 81–111 → 62–77 ms in
+    (``runtime/malloc.py``): it made a 26 MB N = 120 step cheaper (p99 81–111 → 62–77 ms in
     ``heform bench scale``), but raised the fuzz test's memory growth to 188 MiB in one run,
     above its 162 MiB bound.
     """
-    from heform.malloc import mallopt
+    from runtime.malloc import mallopt
 
     ok = mallopt(M_ARENA_MAX, arenas)
     log.debug("malloc arenas capped at %d: %s", arenas, ok)

@@ -28,7 +28,8 @@ COMMANDS: Final[dict[str, str]] = {
     "schema": "heform.commands.schema",
 }
 #: commands that encrypt step after step in this process: they keep freed buffers (malloc.py)
-ENCRYPTING: Final[frozenset[str]] = frozenset({"agent", "simulate", "reproduce", "bench"})
+#: (``agent`` does so itself: agent_client/cli.py, also as ``python -m agent_client``)
+ENCRYPTING: Final[frozenset[str]] = frozenset({"simulate", "reproduce", "bench"})
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -48,10 +49,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Parse ``argv`` and dispatch to the chosen sub-command."""
+    from runtime.process import limit_blas_threads
+
+    limit_blas_threads()  # before any command imports numpy
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command in ENCRYPTING:
-        from heform.malloc import retain_freed_buffers
+        from runtime.malloc import retain_freed_buffers
 
         retain_freed_buffers()
     try:

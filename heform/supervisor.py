@@ -39,30 +39,6 @@ class SupervisorError(RuntimeError):
     """A child failed to start, to become ready in time, or exited unexpectedly."""
 
 
-# -- helpers for the supervised programs themselves ----------------------------------------
-
-
-def setup_logging(level: str, name: str) -> None:
-    """One line per record on stderr, prefixed with the program name."""
-    logging.basicConfig(
-        level=getattr(logging, str(level).upper(), logging.INFO),
-        stream=sys.stderr,
-        format=f"%(asctime)s {name} %(levelname)s %(name)s: %(message)s",
-    )
-
-
-def install_stop_handlers(stop: threading.Event, logger: logging.Logger | None = None) -> None:
-    """SIGINT and SIGTERM set ``stop``; the main thread then shuts down cleanly."""
-    out = logger or log
-
-    def handler(signum: int, _frame: object) -> None:
-        out.info("received %s, shutting down", signal.Signals(signum).name)
-        stop.set()
-
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
-
-
 # -- readiness conditions --------------------------------------------------------------------
 
 

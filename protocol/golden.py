@@ -24,8 +24,9 @@ import numpy as np
 from pydantic import BaseModel
 
 from protocol.codec import decode, encode
-from protocol.crypto.lwe import Ciphertext, Context, Enc2Ciphertext, SecretKey
+from protocol.crypto.lwe import Ciphertext, Enc2Ciphertext
 from protocol.crypto.rng import CryptoRng
+from protocol.crypto.secret import SecretContext, SecretKey, secret_context_for
 from protocol.messages import (
     EdgeInput,
     EdgeOutput,
@@ -65,9 +66,9 @@ DOC_PARAM_SET: Final = "paper@N1"
 _FORMAT: Final = "heform golden vectors v1"
 
 
-def golden_key(param_set: str) -> tuple[Context, SecretKey, CryptoRng]:
+def golden_key(param_set: str) -> tuple[SecretContext, SecretKey, CryptoRng]:
     """The published test key of a parameter set and the stream that continues after it."""
-    ctx = context_for(param_set)
+    ctx = secret_context_for(param_set)
     rng = CryptoRng.from_seed(GOLDEN_SEED)
     return ctx, ctx.keygen(rng), rng
 
@@ -241,7 +242,7 @@ def describe(node: object) -> object:
 
 def plaintext_of(block: CiphertextBlock, sk: SecretKey) -> int | list[int]:
     """Decrypt a block under ``sk``: Dec for enc; Dec(Enc2(m) ×_C Enc(1)) for enc2."""
-    ctx = context_for(block.param_set)
+    ctx = secret_context_for(block.param_set)
     ct = ciphertext_from_block(block, block.param_set, block.kind, block.shape)
     if isinstance(ct, Enc2Ciphertext):
         one = ctx.enc(sk, np.ones(ct.shape, dtype=np.int64), CryptoRng.from_seed(0))

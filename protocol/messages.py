@@ -236,7 +236,8 @@ class Register(WireModel):
 
     >>> from protocol.crypto.rng import CryptoRng
     >>> from protocol.wire import block_from_ciphertext, context_for
-    >>> ctx, rng = context_for("paper@N1"), CryptoRng.from_seed(1)
+    >>> from protocol.crypto.secret import secret_context_for
+    >>> ctx, rng = secret_context_for("paper@N1"), CryptoRng.from_seed(1)
     >>> sk = ctx.keygen(rng)
     >>> keys = EvalKeys(**{
     ...     k: block_from_ciphertext(ctx.enc2(sk, m, rng))

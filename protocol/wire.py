@@ -8,9 +8,9 @@ elements in row-major order of its logical shape — ``(*shape, N+1)`` for Enc (
 column ``j``) — each written as a little-endian unsigned integer of ``width`` bytes.
 Ciphertexts never travel pickled or as lists of Python ints.
 
->>> from protocol.crypto.lwe import Context
 >>> from protocol.crypto.rng import CryptoRng
->>> ctx = context_for("paper@N1")
+>>> from protocol.crypto.secret import secret_context_for
+>>> ctx = secret_context_for("paper@N1")
 >>> rng = CryptoRng.from_seed(1)
 >>> sk = ctx.keygen(rng)
 >>> block = block_from_ciphertext(ctx.enc(sk, [3, -4], rng))

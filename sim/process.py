@@ -61,8 +61,8 @@ from sim.world import PymunkWorld
 if TYPE_CHECKING:
     import zenoh
 
-    from heform.rerun_sink import RerunSink
-    from heform.zenoh_config import ZenohOptions
+    from runtime.rerun_sink import RerunSink
+    from runtime.zenoh_config import ZenohOptions
 
 __all__ = [
     "CommandBoard",
@@ -451,7 +451,7 @@ class SimProcess:
         """Run the configured number of steps (or until stopped); returns the final state."""
         import zenoh
 
-        from heform.zenoh_config import open_session
+        from runtime.zenoh_config import open_session
 
         cfg = self.config
         cc = zenoh.CongestionControl.BLOCK if cfg.lockstep else zenoh.CongestionControl.DROP

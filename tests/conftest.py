@@ -4,9 +4,13 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 
-import pytest
+from runtime.process import limit_blas_threads
 
-from protocol.crypto import kernels
+limit_blas_threads()  # as every heform program does, before numpy loads its BLAS
+
+import pytest  # noqa: E402
+
+from protocol.crypto import kernels  # noqa: E402
 
 
 @pytest.fixture

@@ -30,12 +30,12 @@ import zenoh
 from agent_client.trust import write_trust_file
 from edge_server.signing import create_signing_key
 from heform.supervisor import free_port, port_accepting
-from heform.zenoh_config import ZenohOptions, open_session
 from protocol import keys as K
 from protocol import sim_messages as S
 from protocol.auth import format_public_key
 from protocol.codec import decode
 from protocol.messages import ErrorMessage, RegisterAck, StepResult
+from runtime.zenoh_config import ZenohOptions, open_session
 
 PY: Final[list[str]] = [sys.executable, "-m", "heform"]
 READY_S: Final[float] = 60.0

@@ -31,7 +31,6 @@ from agent_client.encrypted import EncryptedAgent  # noqa: E402
 from agent_client.trust import write_trust_file  # noqa: E402
 from edge_server.signing import create_signing_key  # noqa: E402
 from heform.supervisor import free_port, port_accepting  # noqa: E402
-from heform.zenoh_config import ZenohConfigError, ZenohOptions, open_session  # noqa: E402
 from protocol import keys as K  # noqa: E402
 from protocol import sim_messages as S  # noqa: E402
 from protocol.auth import format_public_key  # noqa: E402
@@ -40,6 +39,7 @@ from protocol.control.scenario import paper_scenario  # noqa: E402
 from protocol.crypto.params import get_preset  # noqa: E402
 from protocol.crypto.rng import CryptoRng  # noqa: E402
 from protocol.messages import ErrorMessage, StepRequest, key_set_id  # noqa: E402
+from runtime.zenoh_config import ZenohConfigError, ZenohOptions, open_session  # noqa: E402
 from sim.runner import make_world  # noqa: E402
 
 TLS_ACL: Final[Path] = Path(__file__).resolve().parent.parent / "deploy" / "tls-acl"
@@ -265,9 +265,10 @@ def test_acl_confines_each_agent_and_refuses_strangers(
         if "/agent/0/" in k or "/agent/1/" in k or "/robot/0/" in k or "/robot/1/" in k
     ]  # fmt: skip
     chimera_got = [k for k, p in chimera_tap.got if p != chimera_step]
+    stolen = [p for _, p in steal.got if p != forged_res]
     print(
         f"[reliability] ACL: forged steps reaching the edge {len(forged_reached)}, agent 1"
-        f" results seen by agent 1 {results_1} / by agent 2 {len([p for _, p in steal.got if p != forged_res])}, agent 2's"
+        f" results seen by agent 1 {results_1} / by agent 2 {len(stolen)}, agent 2's"
         f" wildcard saw {len(received)} messages ({len(foreign_keys)} of others), strangers"
         f" refused {refused}, mixed identity received {len(chimera_got)}"
     )
@@ -277,7 +278,7 @@ def test_acl_confines_each_agent_and_refuses_strangers(
     assert not any(p == forged_res for _, p in own[1].got)
     assert out["agents"][1]["unauthenticated_replies"] == 0
     # (mallory's own forged result reaches its own subscriber inside its session)
-    assert results_1 > 20 and [p for _, p in steal.got if p != forged_res] == []
+    assert results_1 > 20 and stolen == []
     # A wildcard subscription is not among agent 2's allowed key expressions: denied outright,
     # while its own keys deliver (own[2], with the same credentials).
     assert received == [] and foreign_keys == []

@@ -28,7 +28,7 @@ from agent_client.daemon import (  # noqa: E402
     eval_keys_to_wire,
     run_agent,
 )
-from agent_client.encrypted import EncryptedAgent, EncryptedController  # noqa: E402
+from agent_client.encrypted import EncryptedAgent  # noqa: E402
 from agent_client.keyfile import (  # noqa: E402
     KeyFileError,
     KeyThenFreshRng,
@@ -37,8 +37,8 @@ from agent_client.keyfile import (  # noqa: E402
 )
 from agent_client.trust import write_trust_file  # noqa: E402
 from edge_server.signing import create_signing_key  # noqa: E402
+from heform.inprocess import EncryptedController  # noqa: E402
 from heform.supervisor import free_port, port_accepting, wait_for  # noqa: E402
-from heform.zenoh_config import ZenohOptions, open_session  # noqa: E402
 from protocol import keys as K  # noqa: E402
 from protocol import sim_messages as S  # noqa: E402
 from protocol.auth import EdgeSigner, format_public_key  # noqa: E402
@@ -53,6 +53,7 @@ from protocol.messages import (  # noqa: E402
     StepResult,
     key_set_id,
 )
+from runtime.zenoh_config import ZenohOptions, open_session  # noqa: E402
 from sim.runner import make_world  # noqa: E402
 
 PY = [sys.executable, "-m", "heform"]
@@ -375,7 +376,7 @@ def test_warm_up_round_trips_change_nothing_and_precede_the_token(
 
 def test_the_cli_default_warm_up_is_the_agents() -> None:
     import agent_client.daemon as D
-    from heform.commands import agent as command
+    from agent_client import cli as command
 
     assert (
         command.WARM_UP_ROUNDS

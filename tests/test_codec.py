@@ -26,8 +26,8 @@ from protocol.codec import (
     error_reply,
     size_limit,
 )
-from protocol.crypto.lwe import Context
 from protocol.crypto.rng import CryptoRng
+from protocol.crypto.secret import SecretContext, secret_context_for
 from protocol.messages import (
     MESSAGE_CLASSES,
     EdgeInput,
@@ -43,7 +43,7 @@ from protocol.messages import (
     StepResult,
     key_set_id,
 )
-from protocol.wire import CiphertextBlock, block_entries, block_from_ciphertext, context_for
+from protocol.wire import CiphertextBlock, block_entries, block_from_ciphertext
 
 # Small sets keep hypothesis fast while covering both rings (limbs and uint64) and 3 widths.
 PARAM_SETS = ("paper@N1", "u64@N1", "fast@N1")
@@ -53,7 +53,7 @@ FAST = settings(max_examples=50, deadline=None, suppress_health_check=[HealthChe
 # -- strategies -----------------------------------------------------------------------------
 def random_block(param_set: str, kind: str, shape: tuple[int, ...], seed: int) -> CiphertextBlock:
     """A valid block with pseudo-random entries in [0, q) (no encryption needed)."""
-    ctx = context_for(param_set)
+    ctx = secret_context_for(param_set)
     q, width = ctx.params.q, ctx.ring.width
     count = math.prod(block_entries(ctx, kind, shape))  # type: ignore[arg-type]
     rnd = random.Random(seed)
@@ -200,7 +200,7 @@ STRATEGIES: dict[str, st.SearchStrategy[Any]] = {
 @pytest.fixture(scope="module")
 def real() -> dict[str, Any]:
     """Real ciphertexts under one key: a register and a step of agent 0."""
-    ctx = Context.for_preset("paper@N1")
+    ctx = SecretContext.for_preset("paper@N1")
     rng = CryptoRng.from_seed(5)
     sk = ctx.keygen(rng)
 

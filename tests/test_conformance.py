@@ -31,12 +31,12 @@ import zenoh
 
 from heform.conformance import CASE_NAMES, CaseResult, SuiteConfig, run_suite
 from heform.supervisor import port_accepting
-from heform.zenoh_config import ZenohOptions, build_config
 from protocol import keys as K
 from protocol.auth import EdgeSigner
 from protocol.codec import decode, encode
 from protocol.messages import EdgeOutput, Register, RegisterAck, StepRequest, StepResult
 from protocol.wire import CiphertextBlock
+from runtime.zenoh_config import ZenohOptions, build_config
 
 # Every wait here is bounded by one of these (a hung child fails the test, never CI).
 READY_S: Final[float] = 30.0

@@ -16,7 +16,7 @@ import pytest
 zenoh = pytest.importorskip("zenoh")
 
 from heform.supervisor import free_port, port_accepting, wait_for  # noqa: E402
-from heform.zenoh_config import ZenohConfigError, ZenohOptions, build_config, open_session  # noqa: E402
+from runtime.zenoh_config import ZenohConfigError, ZenohOptions, build_config, open_session  # noqa: E402
 
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
 TLS_ACL = DEPLOY / "tls-acl"

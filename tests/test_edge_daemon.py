@@ -29,16 +29,15 @@ from agent_client.daemon import (  # noqa: E402
 )
 from agent_client.encrypted import EncryptedAgent  # noqa: E402
 from edge_server.daemon import outputs_to_wire  # noqa: E402
-from edge_server.evaluate import evaluate_step  # noqa: E402
 from edge_server.signing import create_signing_key, load_signing_key  # noqa: E402
 from heform.supervisor import free_port, port_accepting, wait_for  # noqa: E402
-from heform.zenoh_config import ZenohOptions, open_session  # noqa: E402
 from protocol import keys as K  # noqa: E402
 from protocol.auth import EdgeSigner  # noqa: E402
 from protocol.codec import decode, encode  # noqa: E402
 from protocol.control.scenario import paper_scenario  # noqa: E402
 from protocol.crypto.params import get_preset  # noqa: E402
 from protocol.crypto.rng import CryptoRng  # noqa: E402
+from protocol.evaluate import evaluate_step  # noqa: E402
 from protocol.messages import (  # noqa: E402
     EdgeSpec,
     EdgeStatus,
@@ -49,6 +48,7 @@ from protocol.messages import (  # noqa: E402
     StepResult,
     key_set_id,
 )
+from runtime.zenoh_config import ZenohOptions, open_session  # noqa: E402
 from sim.runner import make_world  # noqa: E402
 
 PY = [sys.executable, "-m", "heform"]

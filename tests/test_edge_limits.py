@@ -135,7 +135,6 @@ zenoh = pytest.importorskip("zenoh")
 from agent_client.daemon import EdgeClient, eval_keys_to_wire, inputs_to_wire  # noqa: E402
 from agent_client.encrypted import EncryptedAgent  # noqa: E402
 from heform.supervisor import free_port, port_accepting, wait_for  # noqa: E402
-from heform.zenoh_config import ZenohOptions, open_session  # noqa: E402
 from protocol import keys as K  # noqa: E402
 from protocol.codec import encode  # noqa: E402
 from protocol.control.scenario import paper_scenario  # noqa: E402
@@ -149,6 +148,7 @@ from protocol.messages import (  # noqa: E402
     StepResult,
     key_set_id,
 )
+from runtime.zenoh_config import ZenohOptions, open_session  # noqa: E402
 from sim.runner import make_world  # noqa: E402
 
 PY = [sys.executable, "-m", "heform"]

@@ -11,16 +11,16 @@ import pytest
 from agent_client.encrypted import (
     NOISE_WARN_FRACTION,
     EncryptedAgent,
-    EncryptedController,
     NoiseWatch,
 )
+from heform.inprocess import EncryptedController
 from protocol.control.encoding import Encoding
 from protocol.control.law import ControlGains
 from protocol.control.quantizers import PlaintextOverflowError, quantize_log
 from protocol.control.scenario import build_scenario, paper_scenario
-from protocol.crypto.lwe import Context
 from protocol.crypto.params import ParamSet, get_preset
 from protocol.crypto.rng import CryptoRng
+from protocol.crypto.secret import SecretContext
 from sim.runner import run
 
 
@@ -151,7 +151,7 @@ def test_security_note_is_logged(caplog: pytest.LogCaptureFixture) -> None:
 # -- the estimator loop alone ---------------------------------------------------------------
 def _estimator_loop(ps: ParamSet, mode: str, steps: int, seed: int):
     """ξ̄̄ ← Enc2(1) ×_C ξ̄̄ + Enc2(Ḡ) ×_C Enc(ȳ); yields (t, Dec ξ, exact ξ, |noise|)."""
-    ctx = Context(ps)
+    ctx = SecretContext(ps)
     rng = CryptoRng.from_seed(seed)
     sk = ctx.keygen(rng)
     one, gain = ctx.enc2(sk, 1, rng), ctx.enc2(sk, 10, rng)

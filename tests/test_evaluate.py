@@ -1,4 +1,4 @@
-"""Tests of edge_server.evaluate: the edge's pure function on ciphertexts."""
+"""Tests of protocol.evaluate: the edge's pure function on ciphertexts."""
 
 from __future__ import annotations
 
@@ -7,18 +7,18 @@ import inspect
 import numpy as np
 import pytest
 
-from edge_server.evaluate import evaluate_step
 from protocol.control.dataflow import EdgeInput, EstimatorInput, EvalKeys
 from protocol.crypto import kernels
 from protocol.crypto.errors import CiphertextShapeError
-from protocol.crypto.lwe import Context
 from protocol.crypto.rng import CryptoRng
+from protocol.crypto.secret import SecretContext
+from protocol.evaluate import evaluate_step
 
 PRESETS = ["paper", "fast@N16"]
 
 
 def _setup(name: str, seed: int = 5):
-    ctx = Context.for_preset(name)
+    ctx = SecretContext.for_preset(name)
     rng = CryptoRng.from_seed(seed)
     sk = ctx.keygen(rng)
     keys = EvalKeys(

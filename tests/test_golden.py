@@ -13,7 +13,8 @@ from typing import Any
 import pytest
 
 from protocol.codec import decode, encode
-from protocol.crypto.lwe import Ciphertext, Enc2Ciphertext, SecretKey
+from protocol.crypto.lwe import Ciphertext, Enc2Ciphertext
+from protocol.crypto.secret import SecretKey, secret_context_for
 from protocol.golden import (
     GOLDEN_SEED,
     blocks_of,
@@ -25,7 +26,7 @@ from protocol.golden import (
     write_golden,
 )
 from protocol.messages import MESSAGE_CLASSES
-from protocol.wire import ciphertext_from_block, context_for
+from protocol.wire import ciphertext_from_block
 
 ROOT = Path(__file__).resolve().parent.parent
 GOLDEN = ROOT / "tests" / "golden"
@@ -68,7 +69,7 @@ def test_ciphertexts_decrypt_to_recorded_plaintexts(name: str) -> None:
         want = entry["plaintexts"][path]
         assert plaintext_of(block, sk) == want, path
         # independently of ×_C: Enc rows via Context.dec, Enc2 via the row with B^i = L
-        ctx = context_for(block.param_set)
+        ctx = secret_context_for(block.param_set)
         ct = ciphertext_from_block(block, block.param_set, block.kind, block.shape)
         if isinstance(ct, Enc2Ciphertext):
             ps = ctx.params
@@ -128,7 +129,7 @@ def test_protocol_doc_worked_decryption() -> None:
     assert f"sk = [{sk}]" in text
     msg = decode((GOLDEN / "doc_example.msgpack").read_bytes())
     ct = ciphertext_from_block(msg.edges[0].gradient, "paper@N1", "enc", (2,))
-    ctx = context_for("paper@N1")
+    ctx = secret_context_for("paper@N1")
     key = published_key("paper@N1")
     assert ctx.dec(key, ct).tolist() == [-3, 5]
     noise = ctx.noise(key, ct).tolist()  # type: ignore[arg-type]

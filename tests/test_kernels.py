@@ -199,9 +199,10 @@ def test_encrypting_and_decrypting_never_load_numba() -> None:
     code = (
         "import sys\n"
         "from protocol.crypto import kernels\n"
-        "from protocol.crypto.lwe import Context\n"
         "from protocol.crypto.rng import CryptoRng\n"
-        "ctx = Context.for_preset('paper'); rng = CryptoRng.from_seed(1); sk = ctx.keygen(rng)\n"
+        "from protocol.crypto.secret import SecretContext\n"
+        "ctx = SecretContext.for_preset('paper'); rng = CryptoRng.from_seed(1)\n"
+        "sk = ctx.keygen(rng)\n"
         "c, c2 = ctx.enc(sk, [3, -4], rng), ctx.enc2(sk, 5, rng)\n"
         "assert ctx.dec(sk, c).tolist() == [3, -4]\n"
         "print('numba' in sys.modules, kernels.ready())\n"

@@ -23,6 +23,7 @@ from protocol.crypto.lwe import Ciphertext, Context, Enc2Ciphertext
 from protocol.crypto.params import PRESETS, get_preset
 from protocol.crypto.ring import LimbRing, U64Ring
 from protocol.crypto.rng import CryptoRng
+from protocol.crypto.secret import SecretContext
 
 #: every preset at a small key length (same p, L, base and error), on both arithmetic paths
 SMALL: Final = [f"{name}@N10" for name in PRESETS if name.startswith("paper")] + [
@@ -38,7 +39,7 @@ PROPERTY: Final = settings(
 @lru_cache(maxsize=32)
 def context(name: str, limbs: bool) -> Context:
     """One Context per (preset, path)."""
-    return Context(get_preset(name), prefer_limbs=limbs)
+    return SecretContext(get_preset(name), prefer_limbs=limbs)
 
 
 def z_p(p: int) -> st.SearchStrategy[int]:
@@ -139,7 +140,7 @@ def test_chains_within_budget_decrypt(
 @pytest.mark.parametrize("name", ["paper", "paper-N30", "u64"])
 def test_full_size_roundtrip(name: str) -> None:
     for limbs in (False, True):
-        ctx = Context(get_preset(name), prefer_limbs=limbs)
+        ctx = SecretContext(get_preset(name), prefer_limbs=limbs)
         rng = CryptoRng.from_seed(f"full/{name}")
         sk = ctx.keygen(rng)
         m = np.array([3, -4, 0, 100], dtype=np.int64)
@@ -153,7 +154,7 @@ def test_full_size_roundtrip(name: str) -> None:
 @pytest.mark.parametrize("name", ["paper-N60", "paper-N90", "paper-N120", "fast"])
 def test_full_size_roundtrip_slow(name: str) -> None:
     for limbs in (False, True):
-        ctx = Context(get_preset(name), prefer_limbs=limbs)
+        ctx = SecretContext(get_preset(name), prefer_limbs=limbs)
         rng = CryptoRng.from_seed(f"full/{name}")
         sk = ctx.keygen(rng)
         c = ctx.enc(sk, [3, -4], rng)
@@ -164,7 +165,10 @@ def test_full_size_roundtrip_slow(name: str) -> None:
 
 def test_paths_are_bit_identical_for_power_of_two_q() -> None:
     # U64Ring and LimbRing draw the same keystream bytes for q = 2^64: same ciphertexts.
-    a, b = Context(get_preset("u64@N16")), Context(get_preset("u64@N16"), prefer_limbs=True)
+    a, b = (
+        SecretContext(get_preset("u64@N16")),
+        SecretContext(get_preset("u64@N16"), prefer_limbs=True),
+    )
     assert isinstance(a.ring, U64Ring) and isinstance(b.ring, LimbRing)
     ra, rb = CryptoRng.from_seed(9), CryptoRng.from_seed(9)
     ska, skb = a.keygen(ra), b.keygen(rb)
@@ -289,7 +293,7 @@ def test_one_pass_and_prepared_products_are_identical(name: str, restore_kernels
     # Both forms of ×_C compute D(c)·M mod q exactly: the same ciphertext, bit for bit. The
     # packed form is built where the one-pass product is not compiled: numpy's path here.
     kernels.set_enabled(False)
-    ctx = Context.for_preset(name)
+    ctx = SecretContext.for_preset(name)
     rng = CryptoRng.from_seed(f"forms/{name}")
     sk = ctx.keygen(rng)
     c = ctx.enc(sk, [3, -4, 5], rng)
@@ -317,7 +321,7 @@ def test_mult_many_is_mult_shared_pair_by_pair(
     name: str, kernels_on: bool, restore_kernels: None
 ) -> None:
     kernels.set_enabled(kernels_on)
-    ctx = Context.for_preset(name)
+    ctx = SecretContext.for_preset(name)
     rng = CryptoRng.from_seed(f"mult-many/{name}")
     sk = ctx.keygen(rng)
     pairs = [

@@ -1,4 +1,4 @@
-"""Tests of heform.malloc: encrypting processes keep freed large buffers."""
+"""Tests of runtime.malloc: encrypting processes keep freed large buffers."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import pytest
 def test_thresholds_are_set_in_a_fresh_process() -> None:
     # In a child process: mallopt changes the whole process, and tests must not leak it.
     code = (
-        "from heform.malloc import retain_freed_buffers as r; "
+        "from runtime.malloc import retain_freed_buffers as r; "
         "import sys; sys.exit(0 if r() and r(1 << 20, 1 << 22) else 3)"
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, timeout=60)

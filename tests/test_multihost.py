@@ -111,7 +111,7 @@ def _netns_of(pid: int) -> int:
 
 OBSERVER_CODE: Final[str] = """
 import json, sys, time, zenoh
-from heform.zenoh_config import ZenohOptions, open_session
+from runtime.zenoh_config import ZenohOptions, open_session
 from protocol import keys as K, sim_messages as S
 endpoint, out = sys.argv[1], sys.argv[2]
 s = open_session(ZenohOptions(connect=(endpoint,)), timeout_s=30)

@@ -11,10 +11,11 @@ import pytest
 
 from protocol.crypto import noise as nz
 from protocol.crypto.errors import NoiseBudgetError, PlaintextOverflowError
-from protocol.crypto.lwe import Ciphertext, Context, SecretKey
+from protocol.crypto.lwe import Ciphertext, Context
 from protocol.crypto.noise import NoiseBound
 from protocol.crypto.params import PRESETS, ParamSet, get_preset
 from protocol.crypto.rng import CryptoRng
+from protocol.crypto.secret import SecretContext, SecretKey
 
 #: the control law's deepest chain: Enc(·) ×_C Enc2 of bounds z̃̄ = 10^3, z̄ = 10^4, c̄ = 10
 CONTROL_CHAIN: Final = (10**3, 10**4, 10)
@@ -33,7 +34,7 @@ def chain_for(ps: ParamSet) -> tuple[int, ...]:
 @lru_cache(maxsize=32)
 def context(name: str, limbs: bool) -> Context:
     """One Context per (preset, path), shared by the tests of this module."""
-    return Context(get_preset(name), prefer_limbs=limbs)
+    return SecretContext(get_preset(name), prefer_limbs=limbs)
 
 
 class FixedPool:
@@ -267,7 +268,7 @@ def test_worst_case_never_exceeded_full_size(name: str) -> None:
 @pytest.mark.parametrize("limbs", PATHS, ids=["default", "limbs"])
 @pytest.mark.parametrize("name", ["paper-N60", "paper-N90", "paper-N120", "fast"])
 def test_worst_case_never_exceeded_full_size_slow(name: str, limbs: bool) -> None:
-    ctx = Context(get_preset(name), prefer_limbs=limbs)
+    ctx = SecretContext(get_preset(name), prefer_limbs=limbs)
     bounds = chain_for(ctx.params)
     rng = CryptoRng.from_seed(f"worst-slow/{name}")
     sk = ctx.keygen(rng)

@@ -7,9 +7,9 @@ from typing import Final
 import numpy as np
 import pytest
 
-from protocol.crypto.lwe import Context
 from protocol.crypto.pool import ZeroPool
 from protocol.crypto.rng import CryptoRng
+from protocol.crypto.secret import SecretContext
 
 TIMEOUT: Final = 30.0  # generous: the machine may be busy; nothing here sleeps
 
@@ -18,7 +18,7 @@ TIMEOUT: Final = 30.0  # generous: the machine may be busy; nothing here sleeps
     ("name", "limbs"), [("paper", False), ("u64@N16", False), ("u64@N16", True)]
 )
 def test_pooled_enc2_decrypts(name: str, limbs: bool) -> None:
-    ctx = Context.for_preset(name, prefer_limbs=limbs)
+    ctx = SecretContext.for_preset(name, prefer_limbs=limbs)
     rng = CryptoRng.from_seed(f"pool/{name}")
     sk = ctx.keygen(rng)
     with ZeroPool(ctx, sk, capacity=6, rng=rng.spawn("pool"), batch=3) as pool:
@@ -31,7 +31,7 @@ def test_pooled_enc2_decrypts(name: str, limbs: bool) -> None:
 
 
 def test_misses_are_counted_and_still_correct() -> None:
-    ctx = Context.for_preset("paper")
+    ctx = SecretContext.for_preset("paper")
     rng = CryptoRng.from_seed("miss")
     sk = ctx.keygen(rng)
     pool = ZeroPool(ctx, sk, capacity=4, rng=rng.spawn("pool"), start=False)
@@ -50,7 +50,7 @@ def test_misses_are_counted_and_still_correct() -> None:
 
 
 def test_pool_blocks_are_fresh_each_time() -> None:
-    ctx = Context.for_preset("u64@N16")
+    ctx = SecretContext.for_preset("u64@N16")
     rng = CryptoRng.from_seed("fresh")
     sk = ctx.keygen(rng)
     with ZeroPool(ctx, sk, capacity=4, rng=rng.spawn("pool")) as pool:
@@ -62,7 +62,7 @@ def test_pool_blocks_are_fresh_each_time() -> None:
 
 
 def test_close_stops_the_thread() -> None:
-    ctx = Context.for_preset("u64@N16")
+    ctx = SecretContext.for_preset("u64@N16")
     rng = CryptoRng.from_seed("close")
     sk = ctx.keygen(rng)
     pool = ZeroPool(ctx, sk, capacity=2, rng=rng.spawn("pool"))
@@ -79,7 +79,7 @@ def test_close_stops_the_thread() -> None:
 
 
 def test_empty_message_takes_no_blocks() -> None:
-    ctx = Context.for_preset("paper")
+    ctx = SecretContext.for_preset("paper")
     rng = CryptoRng.from_seed("empty")
     sk = ctx.keygen(rng)
     pool = ZeroPool(ctx, sk, capacity=2, rng=rng.spawn("pool"), start=False)
@@ -91,7 +91,7 @@ def test_empty_message_takes_no_blocks() -> None:
 
 def test_a_whole_batch_leaves_as_one_contiguous_view() -> None:
     # An agent takes a step's Enc2 masks at once: no copy of megabytes, and still fresh masks.
-    ctx = Context.for_preset("paper")
+    ctx = SecretContext.for_preset("paper")
     rng = CryptoRng.from_seed("batch-view")
     sk = ctx.keygen(rng)
     with ZeroPool(ctx, sk, capacity=5, rng=rng.spawn("pool"), batch=3) as pool:
@@ -117,7 +117,7 @@ def test_a_whole_batch_leaves_as_one_contiguous_view() -> None:
 
 
 def test_a_paused_pool_does_not_refill_until_resumed() -> None:
-    ctx = Context.for_preset("paper@N4")
+    ctx = SecretContext.for_preset("paper@N4")
     rng = CryptoRng.from_seed("pool/pause")
     sk = ctx.keygen(rng)
     with ZeroPool(ctx, sk, capacity=4, rng=rng.spawn("pool"), batch=2) as pool:
@@ -135,7 +135,7 @@ def test_a_paused_pool_does_not_refill_until_resumed() -> None:
 
 
 def test_close_stops_a_paused_filler() -> None:
-    ctx = Context.for_preset("paper@N4")
+    ctx = SecretContext.for_preset("paper@N4")
     rng = CryptoRng.from_seed("pool/pause-close")
     pool = ZeroPool(ctx, ctx.keygen(rng), capacity=2, rng=rng.spawn("pool"), batch=2)
     pool.pause()

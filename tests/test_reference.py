@@ -11,10 +11,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocol.crypto.lwe import Context, SecretKey
+from protocol.crypto.lwe import Context
 from protocol.crypto.params import PRESETS, ParamSet, get_preset
 from protocol.crypto.reference import Reference, cmod, round_div
 from protocol.crypto.rng import CryptoRng
+from protocol.crypto.secret import SecretContext, SecretKey
 
 SMALL: Final = [f"{name}@N10" for name in PRESETS if name.startswith("paper")] + [
     "fast@N16",
@@ -26,7 +27,7 @@ CASES: Final = [(name, limbs) for name in SMALL for limbs in (False, True)]
 @lru_cache(maxsize=32)
 def context(name: str, limbs: bool) -> Context:
     """One Context per (preset, path)."""
-    return Context(get_preset(name), prefer_limbs=limbs)
+    return SecretContext(get_preset(name), prefer_limbs=limbs)
 
 
 def ctx_key(ctx: Context, sk_ref: list[int]) -> SecretKey:
@@ -157,7 +158,7 @@ def test_balanced_top_digit_rule_when_q_is_not_a_power_of_B() -> None:
         error_bound=100,
     )
     assert ps.n_digits == 24 and ps.digit_max == 9
-    ctx = Context(ps)
+    ctx = SecretContext(ps)
     ref = Reference(ps)
     rows = [[ps.q - 1, 10**23 * 8 + 6 * 10**22, 5 * 10**23, 1, 0]]
     d = ctx.digits(ctx.ciphertext_from_ints(rows))[0]

@@ -1,4 +1,4 @@
-"""heform.rerun_sink: mode parsing, recording ids, save paths, entity paths read back from .rrd."""
+"""runtime.rerun_sink: mode parsing, recording ids, save paths, entity paths read back from .rrd."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
-from heform.rerun_sink import (
+from runtime.rerun_sink import (
     APP_ID,
     RECORDING_ID_ENV,
     RERUN_MODE_ENV,

@@ -294,13 +294,6 @@ def test_cli_refuses_bad_configuration(
     assert fragment in captured.err
 
 
-def test_cli_encrypted_not_yet_available(monkeypatch: pytest.MonkeyPatch, capsys) -> None:
-    """Default --controller encrypted: a clear error when agent_client.encrypted is missing."""
-    monkeypatch.setitem(sys.modules, "agent_client.encrypted", None)  # import now fails
-    assert _main(["simulate", "--steps", "5"], monkeypatch) == 2
-    assert "encrypted controller is not yet available" in capsys.readouterr().err
-
-
 def test_cli_encrypted_reports_difference_to_plain(monkeypatch: pytest.MonkeyPatch, capsys) -> None:
     """With agent_client.encrypted present the default run reports μ̂ − μ̂_plain (a number)."""
     if importlib.util.find_spec("agent_client.encrypted") is None:

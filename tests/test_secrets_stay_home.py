@@ -36,7 +36,6 @@ from live_fleet import assert_converged, fleet_dir  # noqa: E402
 from agent_client.daemon import eval_keys_to_wire  # noqa: E402
 from agent_client.encrypted import EncryptedAgent  # noqa: E402
 from agent_client.keyfile import KeyThenFreshRng, read_seed  # noqa: E402
-from heform.zenoh_config import ZenohOptions, open_session  # noqa: E402
 from protocol import keys as K  # noqa: E402
 from protocol import sim_messages as S  # noqa: E402
 from protocol.auth import ATTACHMENT_BYTES  # noqa: E402
@@ -47,6 +46,7 @@ from protocol.control.scenario import build_scenario  # noqa: E402
 from protocol.crypto.params import get_preset  # noqa: E402
 from protocol.messages import key_set_id  # noqa: E402
 from protocol.wire import CiphertextBlock, WireModel  # noqa: E402
+from runtime.zenoh_config import ZenohOptions, open_session  # noqa: E402
 
 FLEET: Final[str] = "default"
 PRESET: Final[str] = "paper"

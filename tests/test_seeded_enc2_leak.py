@@ -17,13 +17,13 @@ from __future__ import annotations
 
 import pytest
 
-from protocol.crypto.lwe import Context
 from protocol.crypto.params import get_preset
 from protocol.crypto.reference import cmod
 from protocol.crypto.rng import CryptoRng
+from protocol.crypto.secret import SecretContext
 
 PS = get_preset("paper@N4")  # B = 10, so m·B^i shows as m followed by i zeros
-CTX = Context(PS)
+CTX = SecretContext(PS)
 N, N1, L_DIG, Q, BASE = PS.n, PS.n + 1, PS.n_digits, PS.q, PS.base
 Mat = list[list[int]]
 

@@ -17,7 +17,7 @@ zenoh = pytest.importorskip("zenoh")
 
 from agent_client.shm import SHM_MIN_BYTES, ShmPublisher, ShmPutter  # noqa: E402
 from heform.supervisor import free_port, port_accepting, wait_for  # noqa: E402
-from heform.zenoh_config import ZenohOptions, open_session  # noqa: E402
+from runtime.zenoh_config import ZenohOptions, open_session  # noqa: E402
 
 PY = [sys.executable, "-m", "heform"]
 KEY = "heform-test/shm"

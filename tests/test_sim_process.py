@@ -21,8 +21,6 @@ import numpy as np
 import pytest
 import zenoh
 
-from heform.rerun_sink import RECORDING_ID_ENV
-from heform.zenoh_config import ZenohOptions, build_config
 from protocol.sim_messages import (
     Command,
     Measurement,
@@ -33,6 +31,8 @@ from protocol.sim_messages import (
     measurement_wildcard,
     status_key,
 )
+from runtime.rerun_sink import RECORDING_ID_ENV
+from runtime.zenoh_config import ZenohOptions, build_config
 from sim.process import SimConfig
 from sim.runner import PlainController, run
 

@@ -27,7 +27,7 @@ from typing import Any, Final
 import numpy as np
 import pytest
 
-from heform.rerun_sink import ROBOT_COLORS
+from runtime.rerun_sink import ROBOT_COLORS
 
 REPO: Final[Path] = Path(__file__).resolve().parents[1]
 CHROMIUM_CANDIDATES: Final[tuple[str, ...]] = ("/usr/bin/chromium", "chromium", "chromium-browser")
@@ -66,7 +66,7 @@ def router() -> Iterator[str]:
     """A zenoh router in this process on a random loopback port (scouting off)."""
     import zenoh
 
-    from heform.zenoh_config import ZenohOptions, build_config
+    from runtime.zenoh_config import ZenohOptions, build_config
 
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     with zenoh.open(build_config(ZenohOptions(listen=(endpoint,)), mode="router")):

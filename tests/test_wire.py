@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from protocol.crypto.lwe import Ciphertext, Context, Enc2Ciphertext
+from protocol.crypto.lwe import Ciphertext, Enc2Ciphertext
 from protocol.crypto.params import get_preset
 from protocol.crypto.rng import CryptoRng
+from protocol.crypto.secret import SecretContext, secret_context_for
 from protocol.wire import (
     CiphertextBlock,
     ErrorCode,
@@ -26,7 +27,7 @@ SETS = ("paper@N1", "paper@N4", "u64@N2", "fast@N2", "paper")
 
 
 def _key(name: str, seed: int = 3):  # type: ignore[no-untyped-def]
-    ctx = context_for(name)
+    ctx = secret_context_for(name)
     rng = CryptoRng.from_seed(seed)
     return ctx, ctx.keygen(rng), rng
 
@@ -111,20 +112,20 @@ def test_context_cache_and_names() -> None:
 def test_block_from_other_ring_representation() -> None:
     # q = 2^64 on the limb path (prefer_limbs) must give the same wire bytes as on uint64
     ps = get_preset("u64@N2")
-    limb = Context(ps, prefer_limbs=True)
+    limb = SecretContext(ps, prefer_limbs=True)
     rng = CryptoRng.from_seed(4)
     sk = limb.keygen(rng)
     c = limb.enc(sk, [9, -9], rng)
     block = block_from_ciphertext(c)
     native = ciphertext_from_block(block, "u64@N2", "enc", (2,))
-    assert [int(v) for v in context_for("u64@N2").to_ints(native).reshape(-1)] == [
+    assert [int(v) for v in secret_context_for("u64@N2").to_ints(native).reshape(-1)] == [
         int(v) for v in limb.to_ints(c).reshape(-1)
     ]
 
 
 def test_block_from_foreign_params_refused() -> None:
     ps = get_preset("paper@N1").model_copy(update={"L": 10**10})
-    ctx = Context(ps)
+    ctx = SecretContext(ps)
     rng = CryptoRng.from_seed(1)
     with pytest.raises(ProtocolError) as info:
         block_from_ciphertext(ctx.enc(ctx.keygen(rng), 1, rng))
@@ -169,7 +170,7 @@ def _validation_type(**fields: object) -> str:
 
 
 def test_block_model_validation() -> None:
-    ctx = context_for("paper@N1")
+    ctx = secret_context_for("paper@N1")
     w = ctx.ring.width
     n = math.prod(block_entries(ctx, "enc", ()))
     ok = {"param_set": "paper@N1", "kind": "enc", "width": w, "shape": [], "data": bytes(n * w)}

@@ -1,4 +1,4 @@
-"""heform.zenoh_config: defaults, precedence (defaults < file < flags), sessions that open."""
+"""runtime.zenoh_config: defaults, precedence (defaults < file < flags), sessions that open."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import pytest
 zenoh = pytest.importorskip("zenoh")
 
 from heform.supervisor import free_port  # noqa: E402
-from heform.zenoh_config import (  # noqa: E402
+from runtime.zenoh_config import (  # noqa: E402
     DEFAULT_ENDPOINT,
     ZenohConfigError,
     ZenohOptions,

@@ -201,10 +201,10 @@ def _run(args: argparse.Namespace, logs: Path) -> int:
     from edge_server.replicas import rendezvous_owner
     from edge_server.signing import create_signing_key
     from heform.supervisor import free_port, port_accepting
-    from heform.zenoh_config import ZenohOptions, open_session
     from protocol import keys as K
     from protocol.codec import decode
     from protocol.messages import StepResult
+    from runtime.zenoh_config import ZenohOptions, open_session
     from sim.runner import make_world
 
     both = set(REPLICAS)

@@ -378,7 +378,7 @@ def run_case(
     endpoint: str, fleet: str, n_agents: int, preset: str, args: argparse.Namespace
 ) -> dict[str, Any]:
     """Open K sessions, register K agents, drive them at the rate, collect the figures."""
-    from heform.zenoh_config import ZenohOptions, open_session
+    from runtime.zenoh_config import ZenohOptions, open_session
 
     period = 1.0 / args.rate
     agents: list[SimAgent] = []
@@ -628,8 +628,8 @@ def run_live(duration_s: float) -> dict[str, Any]:
 
 def _edge_alive_probe(endpoint: str, fleet: str) -> Any:
     """A readiness condition: the edge's liveliness token is visible through the router."""
-    from heform.zenoh_config import ZenohOptions, open_session
     from protocol import keys as K
+    from runtime.zenoh_config import ZenohOptions, open_session
 
     state: dict[str, Any] = {}
 

@@ -88,12 +88,12 @@ def _measurements(count: int) -> list:  # list[AgentMeasurement]
 
 def _bench(family: str, n: int, samples: int, deadline: float, meas: list) -> list[StepRow]:
     from agent_client.encrypted import EncryptedAgent
-    from edge_server.evaluate import evaluate_step
     from heform.reproduce.reference_step import ReferenceAgent
     from protocol.auth import EdgeSigner, TrustedEdges
     from protocol.control.scenario import paper_scenario
     from protocol.crypto.params import get_preset
     from protocol.crypto.rng import CryptoRng
+    from protocol.evaluate import evaluate_step
 
     ps = get_preset(_preset(family, n))
     law = paper_scenario().agent_law(0)

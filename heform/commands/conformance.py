@@ -75,14 +75,14 @@ def run(args: argparse.Namespace) -> int:
     """Open a client session, run every case, print the table (or JSON); 0 iff all pass."""
     from heform.conformance import CASE_NAMES, SuiteConfig, format_table, run_suite
     from heform.conformance.agents import SuiteAgent
-    from heform.supervisor import setup_logging
-    from heform.zenoh_config import ZenohConfigError, ZenohOptions, open_session
     from protocol import keys as K
     from protocol.codec import SIZE_LIMITS
     from protocol.crypto.errors import CryptoError
     from protocol.crypto.params import get_preset
     from protocol.messages import MAX_AGENT_ID
     from protocol.wire import ProtocolError, context_for
+    from runtime.process import setup_logging
+    from runtime.zenoh_config import ZenohConfigError, ZenohOptions, open_session
 
     setup_logging(args.log_level, "conformance")
     # the test agents use ids agent_base … agent_base + ~40 (and neighbour labels above them)

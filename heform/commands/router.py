@@ -20,7 +20,7 @@ log = logging.getLogger("heform.router")
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the router flags (the shared zenoh flags and a log level)."""
-    from heform.zenoh_config import add_zenoh_arguments
+    from runtime.zenoh_config import add_zenoh_arguments
 
     add_zenoh_arguments(parser)
     parser.add_argument(
@@ -30,8 +30,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Open the router session and hold it until SIGINT/SIGTERM."""
-    from heform.supervisor import install_stop_handlers, setup_logging
-    from heform.zenoh_config import ZenohConfigError, ZenohOptions, build_config, describe
+    from runtime.process import install_stop_handlers, setup_logging
+    from runtime.zenoh_config import ZenohConfigError, ZenohOptions, build_config, describe
 
     setup_logging(args.log_level, "router")
     stop = threading.Event()

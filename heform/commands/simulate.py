@@ -7,7 +7,6 @@ agent 1 carrying μ = 0.1 on both of its edges).
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import sys
 from typing import Any, Final
@@ -17,7 +16,6 @@ HELP: Final[str] = "Run the formation control loop in-process (plain or encrypte
 
 # Exit code for a configuration refused before the run (argparse uses the same for bad flags).
 EXIT_CONFIG: Final[int] = 2
-ENCRYPTED_MODULE: Final[str] = "agent_client.encrypted"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -66,17 +64,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _encrypted_controller(scenario: Any, args: argparse.Namespace) -> Any:
-    """Build agent_client.encrypted.EncryptedController, or explain that it does not exist yet."""
-    try:
-        module = importlib.import_module(ENCRYPTED_MODULE)
-    except ModuleNotFoundError as exc:
-        if exc.name not in (ENCRYPTED_MODULE, "agent_client"):
-            raise
-        raise NotImplementedError(
-            "the encrypted controller is not yet available (module agent_client.encrypted is"
-            " missing); run with --controller plain"
-        ) from None
-    return module.EncryptedController(
+    """The in-process encrypted formation (heform/inprocess.py), keys from the OS by default."""
+    from heform.inprocess import EncryptedController
+
+    return EncryptedController(
         scenario, preset=args.preset, mode=args.mode, key_seed=args.insecure_key_seed
     )
 

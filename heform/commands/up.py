@@ -56,7 +56,7 @@ log = logging.getLogger("heform.up")
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the up flags."""
-    from heform.rerun_sink import add_rerun_arguments
+    from runtime.rerun_sink import add_rerun_arguments
 
     parser.add_argument(
         "--agents", type=int, default=None, metavar="N",
@@ -306,7 +306,7 @@ class Observer:
 
 def _rerun_children(args: argparse.Namespace, sup: Any) -> tuple[list[str], Any]:
     """The --rerun flags every child gets, and a web viewer this process owns (or None)."""
-    from heform.rerun_sink import mode_from_args, resolve_recording_id, start_web_viewer
+    from runtime.rerun_sink import mode_from_args, resolve_recording_id, start_web_viewer
 
     mode = mode_from_args(args).resolved()
     rid = resolve_recording_id(args.rerun_recording_id)
@@ -341,7 +341,6 @@ def _writable(path: Path) -> bool:
 
 def run(args: argparse.Namespace) -> int:
     """Start everything, wait for the run to end, stop everything, report."""
-    from heform.rerun_sink import RerunModeError
     from heform.supervisor import (
         ChildSpec,
         Supervisor,
@@ -351,12 +350,13 @@ def run(args: argparse.Namespace) -> int:
         port_accepting,
         tcp_endpoint,
     )
-    from heform.zenoh_config import ZenohConfigError, ZenohOptions, open_session
     from protocol.control.graphs import GraphError
     from protocol.control.law import ControlGains, GainsError
     from protocol.control.scenario import ScenarioError, build_scenario
     from protocol.crypto.errors import CryptoError
     from protocol.crypto.params import get_preset
+    from runtime.rerun_sink import RerunModeError
+    from runtime.zenoh_config import ZenohConfigError, ZenohOptions, open_session
 
     try:
         scenario = build_scenario(args.graph, args.mu, gains=ControlGains(ts=args.ts))

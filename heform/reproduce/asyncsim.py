@@ -175,7 +175,7 @@ class EncryptedStepper:
 
     def __init__(self, agent: object) -> None:
         """Wrap an ``agent_client.encrypted.EncryptedAgent``."""
-        from edge_server.evaluate import evaluate_step
+        from protocol.evaluate import evaluate_step
 
         self.agent = agent
         self._evaluate = evaluate_step

@@ -65,7 +65,7 @@ class WorldRun:
 
 def _run_world(world: str, cfg: ConvergenceConfig) -> WorldRun:
     """The paper's scenario in one world, encrypted and plaintext, same seed."""
-    from agent_client.encrypted import EncryptedController
+    from heform.inprocess import EncryptedController
     from protocol.control.scenario import paper_scenario
     from sim.runner import run
 

@@ -211,8 +211,8 @@ def side_by_side(
     see the same inputs, so they stay in step.
     """
     from agent_client.encrypted import EncryptedAgent
-    from edge_server.evaluate import evaluate_step
     from protocol.crypto.rng import CryptoRng
+    from protocol.evaluate import evaluate_step
 
     fast = EncryptedAgent(law, params, rng=CryptoRng.from_seed(seed))
     ref = ReferenceAgent(law, params, seed=seed)

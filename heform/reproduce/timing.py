@@ -125,11 +125,11 @@ Built = tuple[Ops, float]  # the operations and the seconds key generation took
 
 def _project_ops(n: int, seed: int) -> Built:
     """This project's four operations at N, keys and operands made outside the timed calls."""
-    from protocol.crypto.lwe import Context
     from protocol.crypto.params import get_preset
     from protocol.crypto.rng import CryptoRng
+    from protocol.crypto.secret import SecretContext
 
-    ctx = Context(get_preset(preset_for(n)))
+    ctx = SecretContext(get_preset(preset_for(n)))
     rng = CryptoRng.from_seed(seed)
     t0 = time.perf_counter()
     sk = ctx.keygen(rng)

@@ -1,4 +1,6 @@
-"""The paper's LWE scheme (section II.A): Enc, Dec, +, Enc2, D and ×_C, vectorised.
+"""The paper's LWE scheme (section II.A), public half: ciphertexts, +, D and ×_C, vectorised.
+
+The secret-key half (keygen, Enc, Enc2, Dec) is :mod:`protocol.crypto.secret`.
 
 Notation follows the paper. For a message vector m (any shape), ``enc`` returns rows
 ``[b, A]`` with ``b = (−A·sk + L·m + e) mod q``; ``dec`` computes ``⌈((c·s) mod q)/L⌋`` with
@@ -8,8 +10,9 @@ and ``O`` an encryption of the zero vector of length l·(N+1); ``mult`` (×_C) i
 entry r = i·(N+1) + j is digit i of column j).
 
 >>> from protocol.crypto.rng import CryptoRng
+>>> from protocol.crypto.secret import SecretContext
 >>> rng = CryptoRng.from_seed(1)
->>> ctx = Context.for_preset("paper")
+>>> ctx = SecretContext.for_preset("paper")
 >>> sk = ctx.keygen(rng)
 >>> c = ctx.enc(sk, [3, -4], rng)
 >>> M = ctx.enc2(sk, [5, 6], rng)
@@ -22,7 +25,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
-from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
@@ -34,10 +36,6 @@ from protocol.crypto.errors import (
 )
 from protocol.crypto.params import ParamSet, get_preset
 from protocol.crypto.ring import Elems, Ring, make_ring
-from protocol.crypto.rng import CryptoRng
-
-if TYPE_CHECKING:
-    from protocol.crypto.pool import ZeroPool
 
 I64 = npt.NDArray[np.int64]
 
@@ -45,29 +43,6 @@ I64 = npt.NDArray[np.int64]
 def _limb_axes(data: Elems) -> int:
     """1 for limb arrays (int64, or uint16 storage: a trailing limb axis), 0 for uint64."""
     return 0 if data.dtype == np.uint64 else 1
-
-
-@dataclass(frozen=True, eq=False)
-class SecretKey:
-    """sk ∈ Z_q^N (or a small vector for ternary/Gaussian secrets). Never leaves its agent."""
-
-    params: ParamSet
-    data: Elems | I64
-    small: bool
-
-    def __repr__(self) -> str:  # never print key material
-        return f"SecretKey(params={self.params.name!r}, N={self.params.n}, <redacted>)"
-
-    def ints(self, ring: Ring) -> list[int]:
-        """sk as Python ints in [0, q) (vectors, reference checks)."""
-        if self.small:
-            return [int(v) % self.params.q for v in np.asarray(self.data)]
-        return [int(v) for v in ring.to_ints(self.data)]
-
-    @cached_property
-    def _plans(self) -> dict[tuple[str, int], object]:
-        """Per-ring product plans of this key (Ring.prepare_key), built on first use."""
-        return {}
 
 
 @dataclass(frozen=True, eq=False)
@@ -106,7 +81,11 @@ class Enc2Ciphertext:
 
 
 class Context:
-    """All operations of one parameter set, on its fastest exact ring."""
+    """The public evaluator of one parameter set, on its fastest exact ring: +, −, ×_C.
+
+    All the edge needs, and nothing that touches a key: keygen, Enc, Enc2 and Dec are
+    :class:`protocol.crypto.secret.SecretContext`'s, which only the agent side imports.
+    """
 
     def __init__(self, params: ParamSet, *, prefer_limbs: bool = False) -> None:
         self.params = params
@@ -183,85 +162,6 @@ class Context:
                 f"Enc2 ciphertext must end in ({self.params.rows}, {self.n1}), got shape {shp}"
             )
 
-    # -- key generation -------------------------------------------------------------------
-    def keygen(self, rng: CryptoRng | None = None) -> SecretKey:
-        """sk of length N from the parameter set's secret distribution."""
-        rng = rng or CryptoRng()
-        n = self.params.n
-        if self.params.secret == "uniform":
-            return SecretKey(self.params, self.ring.uniform((n,), rng), small=False)
-        if self.params.secret == "ternary":
-            return SecretKey(self.params, rng.ternary(n), small=True)
-        return SecretKey(
-            self.params, rng.discrete_gaussian(float(self.params.secret_sigma or 1), n), small=True
-        )
-
-    def _plan(self, sk: SecretKey) -> object:
-        """The ring's product plan for sk, cached on the key."""
-        tag = (type(self.ring).__name__, self.ring.q)
-        plans = sk._plans
-        plan = plans.get(tag)
-        if plan is None:
-            plan = plans[tag] = self.ring.prepare_key(sk.data, sk.small)
-        return plan
-
-    def secret_vector_ints(self, sk: SecretKey) -> list[int]:
-        """s = [1, skᵀ]ᵀ as Python ints in [0, q)."""
-        return [1, *sk.ints(self.ring)]
-
-    # -- Enc / Dec --------------------------------------------------------------------------
-    def _errors(self, count: int, rng: CryptoRng) -> I64:
-        if self.params.error == "uniform":
-            return rng.uniform_symmetric(int(self.params.error_bound or 0), count)
-        return rng.discrete_gaussian(float(self.params.sigma or 1), count)
-
-    def _enc_raw(self, sk: SecretKey, m: I64, rng: CryptoRng, compact: bool = False) -> Elems:
-        # The ring draws A first, then asks for the errors: the keystream order of Enc.
-        return self.ring.enc_rows(
-            m.shape,
-            self.params.n,
-            self._plan(sk),
-            m,
-            self.params.L,
-            lambda count: self._errors(count, rng),
-            rng,
-            compact=compact,
-        )
-
-    def enc(self, sk: SecretKey, m: object, rng: CryptoRng | None = None) -> Ciphertext:
-        """Enc(m) = [(−A·sk + L·m + e) mod q, A] for every entry of m."""
-        msg = self._message(m)
-        return Ciphertext(self.params, self._enc_raw(sk, msg, rng or CryptoRng()))
-
-    def enc_zero_block(self, sk: SecretKey, count: int, rng: CryptoRng) -> Elems:
-        """O: ``count`` stacked encryptions of zero, shape (count, l·(N+1), N+1).
-
-        Returned in the ring's storage form for matrices (:meth:`Ring.compact`), as Enc2
-        ciphertexts hold them.
-        """
-        zeros = np.zeros((count, self.params.rows), dtype=np.int64)
-        return self._enc_raw(sk, zeros, rng, compact=True)
-
-    def phase(self, sk: SecretKey, c: Ciphertext) -> Elems:
-        """(c·s) mod q = b + A·sk."""
-        self._check_ct(c)
-        return self.ring.phase(c.data, self._plan(sk))
-
-    def dec(self, sk: SecretKey, c: Ciphertext) -> I64:
-        """Dec(c) = ⌈((c·s) mod q)/L⌋, in Z_p."""
-        m, _ = self.dec_with_noise(sk, c)
-        return m
-
-    def noise(self, sk: SecretKey, c: Ciphertext) -> I64:
-        """Exact noise e = ((c·s) mod q) − L·Dec(c): the agent-side diagnostic."""
-        _, e = self.dec_with_noise(sk, c)
-        return e
-
-    def dec_with_noise(self, sk: SecretKey, c: Ciphertext) -> tuple[I64, I64]:
-        """(Dec(c), noise) in one pass."""
-        self._check_ct(c)
-        return self.ring.phase_round(c.data, self._plan(sk), self.params.L, self.params.p)
-
     # -- homomorphic operations -------------------------------------------------------------
     def add(self, c1: Ciphertext, c2: Ciphertext) -> Ciphertext:
         """Enc(m1) + Enc(m2) mod q, decrypting to m1 + m2 while |m1 + m2| < p/2."""
@@ -278,49 +178,6 @@ class Context:
         if c1.data.shape != c2.data.shape:
             raise CiphertextShapeError(f"cannot subtract shapes {c1.shape} and {c2.shape}")
         return Ciphertext(self.params, self.ring.sub(c1.data, c2.data))
-
-    def gadget_rows(self, m: I64) -> Elems:
-        """m·R restricted to its non-zero entries: m·B^i for each digit i, shape (..., l)."""
-        return self.ring.mul_small(self._gadget, np.asarray(m, dtype=np.int64)[..., None])
-
-    def enc2(
-        self,
-        sk: SecretKey,
-        m: object,
-        rng: CryptoRng | None = None,
-        pool: ZeroPool | None = None,
-    ) -> Enc2Ciphertext:
-        """Enc2(m) = m·R + O; with a pool, O comes from precomputed encryptions of zero."""
-        msg = self._message(m)
-        shape = msg.shape
-        count = int(np.prod(shape, dtype=np.int64))
-        if pool is not None:
-            o = self.ring.compact(pool.take(count))
-        else:
-            o = self.enc_zero_block(sk, count, rng or CryptoRng())
-        o = o.reshape((count, self.params.rows, self.n1, *o.shape[3:]))
-        return Enc2Ciphertext(
-            self.params,
-            self._add_mr(o, msg.reshape(count)).reshape(
-                (*shape, self.params.rows, self.n1, *o.shape[3:])
-            ),
-        )
-
-    def _add_mr(self, o: Elems, m: I64) -> Elems:
-        """O + m·R in place on a (count, rows, N+1) block."""
-        # R's non-zero entries (row i·(N+1) + j, column j) as a strided view (count, l, N+1):
-        # no gather or scatter, and B^i broadcasts over j.
-        st = o.strides
-        nz = np.lib.stride_tricks.as_strided(
-            o,
-            (o.shape[0], self.l, self.n1, *o.shape[3:]),
-            (st[0], self.n1 * st[1], st[1] + st[2], *st[3:]),
-            writeable=True,
-        )
-        m_col = np.asarray(m, dtype=np.int64)[:, None, None]
-        # (storage limbs are canonical, so the canonical result fits them back exactly)
-        nz[...] = self.ring.muladd_small(nz, self._gadget_b, m_col)
-        return o
 
     def digits(self, c: Ciphertext) -> I64:
         """D(c): digit vectors of length l·(N+1) in the row order of R."""

@@ -11,15 +11,15 @@ from collections import deque
 
 import numpy as np
 
-from protocol.crypto.lwe import Context, SecretKey
 from protocol.crypto.ring import Elems
 from protocol.crypto.rng import CryptoRng
+from protocol.crypto.secret import SecretContext, SecretKey
 
 
 class ZeroPool:
     """A bounded pool of Enc(0_{l(N+1)}) blocks, refilled by a daemon thread.
 
-    >>> ctx = Context.for_preset("paper")
+    >>> ctx = SecretContext.for_preset("paper")
     >>> rng = CryptoRng.from_seed(3)
     >>> sk = ctx.keygen(rng)
     >>> with ZeroPool(ctx, sk, capacity=4, rng=rng.spawn("pool")) as pool:
@@ -30,7 +30,7 @@ class ZeroPool:
 
     def __init__(
         self,
-        ctx: Context,
+        ctx: SecretContext,
         sk: SecretKey,
         capacity: int = 64,
         rng: CryptoRng | None = None,

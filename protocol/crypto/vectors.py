@@ -143,12 +143,12 @@ def export_vectors(
     max_entries: int = DEFAULT_MAX_ENTRIES,
 ) -> dict[str, Any]:
     """Generate a test-vector document with the vectorised Context (reproducible from seed)."""
-    from protocol.crypto.lwe import Context  # lwe imports params; keep this module light
+    from protocol.crypto.secret import SecretContext  # lwe imports params; keep this light
 
     counts = counts or CaseCounts()
     if counts.enc < 2:
         raise ValueError(f"need at least 2 enc cases, got {counts.enc}")
-    ctx = Context(params)
+    ctx = SecretContext(params)
     rng = CryptoRng.from_seed(seed)
     sk = ctx.keygen(rng)
     p = params.p

@@ -20,7 +20,7 @@ import logging
 import sys
 from typing import Final
 
-log = logging.getLogger("heform.malloc")
+log = logging.getLogger("runtime.malloc")
 
 _MiB: Final[int] = 1024 * 1024
 #: buffers up to this size come from the heap (glibc's default grows to at most 32 MiB)
