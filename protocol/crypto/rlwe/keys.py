@@ -145,14 +145,13 @@ def _decode(ps: RingParamSet, x: int) -> tuple[int, int]:
 
 
 def _phase_ints(sk: RingSecretKey, c: RlweCiphertext, count: int) -> list[int]:
+    """The first ``count`` phase coefficients, centred mod Q (CRT on Python ints)."""
     ps = sk.params
     ph = phase(sk, c)
-    ctx = RnsContext.of(ps)
     crt = [(ps.Q // q) * pow(ps.Q // q, -1, q) for q in ps.primes]
     vals = [
         sum(w * int(ph[j, i]) for j, w in enumerate(crt)) % ps.Q for i in range(min(count, ps.n))
     ]
-    del ctx
     return _centred(ps, vals)
 
 
