@@ -8,8 +8,8 @@ carry under the test key and the key itself, so another implementation can check
 and its decryption against them.
 
 >>> files = golden_files()
->>> sorted(files)[:3]
-['doc_example.msgpack', 'error.msgpack', 'golden.json']
+>>> sorted(files)[:4]
+['doc_example.msgpack', 'doc_register.msgpack', 'doc_step.msgpack', 'error.msgpack']
 """
 
 from __future__ import annotations
@@ -201,6 +201,42 @@ def _messages() -> tuple[dict[str, tuple[Message, dict[str, int | list[int]]]], 
         edges=(EdgeOutput(edge="3-1", gradient=doc.enc("edges.0.gradient", [-3, 5])),),
     )
     out["doc_example"] = (example, dict(doc.plain))
+    doc.plain.clear()
+
+    # docs/protocol.md §6.1: the Register and the Step that doc_example answers, at N = 1 (the
+    # doc stream continues after doc_example, so adding these left its bytes unchanged).
+    doc_keys = EvalKeys(
+        c1=doc.enc2("eval_keys.c1", 100),
+        c2=doc.enc2("eval_keys.c2", 100),
+        one=doc.enc2("eval_keys.one", 1),
+        gain=doc.enc2("eval_keys.gain", 100),
+    )
+    doc_ksid = key_set_id(doc_keys)
+    doc_register = Register(
+        agent_id=0,
+        param_set=DOC_PARAM_SET,
+        key_set_id=doc_ksid,
+        eval_keys=doc_keys,
+        edges=(EdgeSpec(edge="3-1", estimating=False),),
+    )
+    out["doc_register"] = (doc_register, dict(doc.plain))
+    doc.plain.clear()
+    doc_step = StepRequest(
+        agent_id=0,
+        key_set_id=doc_ksid,
+        seq=7,
+        mode="evolve",
+        edges=(
+            EdgeInput(
+                edge="3-1",
+                z=doc.enc2("edges.0.z", [-450, 780]),
+                z_inv=doc.enc2("edges.0.z_inv", 1110),
+                e=doc.enc("edges.0.e", -99),
+                estimator=None,
+            ),
+        ),
+    )
+    out["doc_step"] = (doc_step, dict(doc.plain))
     return out, mk, doc
 
 

@@ -232,7 +232,8 @@ class EdgeSpec(WireModel):
 class Register(WireModel):
     """Agent → edge: store my evaluation keys and edges; answered by :class:`RegisterAck`.
 
-    Registering again with the same keys is idempotent; new keys replace the old key set.
+    Registering again with the same keys is idempotent, except that it replaces the stored
+    edges and estimating flags with the message's; new keys replace the old key set.
 
     >>> from protocol.crypto.rng import CryptoRng
     >>> from protocol.wire import block_from_ciphertext, context_for
@@ -302,7 +303,8 @@ class EdgeInput(WireModel):
     z_inv: Enc2Scalar = Field(description="Enc2 of quantised ‖z_k‖⁻¹")
     e: EncScalar = Field(description="Enc of the quantised distance error e_k")
     estimator: EstimatorInput | None = Field(
-        default=None, description="present exactly on the agent's estimating edges"
+        default=None,
+        description="present exactly on the edges registered as estimating (else MALFORMED)",
     )
 
 

@@ -377,3 +377,46 @@ def test_doc_lists_every_case() -> None:
     rows = re.findall(r"^\| (`[a-z_]+`(?:, `[a-z_]+`)*) \|", section, re.M)
     documented = [name for row in rows for name in re.findall(r"`([a-z_]+)`", row)]
     assert documented == list(CASE_NAMES)
+
+
+def test_usage_example_passes_as_written(log_dir: Path) -> None:
+    """docs/usage.md's router, edge and conformance lines (on a free port) pass every case."""
+    import re
+    import shlex
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "usage.md").read_text("utf-8")
+    section = text.split("## heform conformance and heform schema", 1)[1]
+    block = re.search(r"```sh\n(.*?)```", section, re.S)
+    assert block is not None, "docs/usage.md lost the conformance example"
+    lines = [ln.split("#")[0].strip().rstrip("&").strip() for ln in block.group(1).splitlines()]
+    argv = {ln.split()[1]: shlex.split(ln)[2:] for ln in lines if ln.startswith("heform ")}
+    assert {"router", "edge", "conformance"} <= set(argv), lines
+    port = _free_port()
+
+    def local(args: list[str]) -> list[str]:
+        return [a.replace("127.0.0.1:7447", f"127.0.0.1:{port}") for a in args]
+
+    edge_args = local(argv["edge"])
+    fleet = edge_args[edge_args.index("--fleet") + 1] if "--fleet" in edge_args else "default"
+    with _child("usage-router", ["router", *local(argv["router"])], log_dir) as router:
+        _wait(lambda: port_accepting("127.0.0.1", port), "router port", router)
+        endpoint = f"tcp/127.0.0.1:{port}"
+        with zenoh.open(build_config(ZenohOptions(connect=(endpoint,)), mode="client")) as s:
+            alive = threading.Event()
+            watch = s.liveliness().declare_subscriber(
+                K.edge_alive_pattern(fleet), lambda _: alive.set(), history=True
+            )
+            try:
+                with _child("usage-edge", ["edge", *edge_args], log_dir) as edge:
+                    _wait(alive.is_set, "the usage example's edge token", edge)
+                    cmd = ["conformance", *local(argv["conformance"])]
+                    done = subprocess.run(
+                        [sys.executable, "-m", "heform", *cmd],
+                        capture_output=True, text=True, timeout=CLI_S * 3, check=False,
+                    )  # fmt: skip
+            finally:
+                watch.undeclare()
+    records = json.loads(done.stdout)
+    failed = [r for r in records if not r["passed"]]
+    assert done.returncode == 0 and not failed, (failed, done.stderr[-2000:])
+    assert [r["case"] for r in records] == list(CASE_NAMES)

@@ -134,3 +134,25 @@ def test_protocol_doc_worked_decryption() -> None:
     assert ctx.dec(key, ct).tolist() == [-3, 5]
     noise = ctx.noise(key, ct).tolist()  # type: ignore[arg-type]
     assert f"noise +{noise[0]}" in text and f"noise +{noise[1]}" in text
+
+
+def test_protocol_doc_register_and_step_excerpts_are_the_golden_files() -> None:
+    """§6.1: every shown line of the Register and Step dumps is the file's bytes at its offset."""
+    text = (ROOT / "docs" / "protocol.md").read_text(encoding="utf-8")
+    blocks = re.findall(r"```hexdump-excerpt\n(.*?)```", text, re.S)
+    assert len(blocks) == 2, "docs/protocol.md §6.1 should show a Register and a Step"
+    for block, name in zip(blocks, ("doc_register", "doc_step"), strict=True):
+        data = (GOLDEN / f"{name}.msgpack").read_bytes()
+        assert decode(data).type == name.removeprefix("doc_")
+        end = 0
+        for line in block.splitlines():
+            if line.lstrip().startswith("…"):
+                continue  # an elided stretch of a block's data
+            offset, _, rest = line.partition(":")
+            at = int(offset, 16)
+            chunk = bytes.fromhex(rest.split("#")[0])
+            assert data[at : at + len(chunk)] == chunk, (name, line)
+            end = at + len(chunk)
+        assert end == len(data), f"{name}: the dump stops at {end} of {len(data)} bytes"
+        size = f"{len(data):,}".replace(",", " ")
+        assert f"`tests/golden/{name}.msgpack` ({size}" in text, (name, "size in §6.1")
