@@ -1,8 +1,19 @@
-"""Fixtures shared by several test modules."""
+"""Fixtures shared by several test modules, and the suite's tiers.
+
+Every test is marked by where it runs, automatically (pytest_collection_modifyitems):
+
+* ``live``: starts processes, a router or a Zenoh session (whole modules in LIVE_MODULES,
+  and any test that asks for a fixture in LIVE_FIXTURES);
+* ``root``: needs network namespaces (ROOT_MODULES; skips itself without root);
+* ``slow`` and ``perf`` (compares timings) are set by hand where they apply.
+
+``make check`` runs the rest (the inner loop); ``make test`` runs everything.
+"""
 
 from __future__ import annotations
 
 from collections.abc import Iterator
+from typing import Final
 
 from runtime.process import limit_blas_threads
 
@@ -19,3 +30,30 @@ def restore_kernels() -> Iterator[None]:
     before = kernels.enabled()
     yield
     kernels.set_enabled(before)
+
+
+#: modules whose tests start processes, routers or sessions (or read Rerun recordings of them)
+LIVE_MODULES: Final = frozenset(
+    {
+        "test_access_control", "test_bench", "test_bench_scale", "test_bench_step",
+        "test_conformance", "test_deploy_configs", "test_edge_daemon", "test_edge_limits",
+        "test_faults", "test_forged_replies", "test_fuzz_edge", "test_lossy", "test_multihost",
+        "test_reproduce", "test_secrets_stay_home", "test_shm", "test_sim_process",
+        "test_up_e2e", "test_web_viewer", "test_zenoh_config", "test_cli_params",
+        "test_rlwe_cli",
+    }
+)  # fmt: skip
+#: fixtures that open a router or a session: a test asking for one is live
+LIVE_FIXTURES: Final = frozenset({"router", "session", "tampering", "tls_dir", "sessions"})
+ROOT_MODULES: Final = frozenset({"test_multihost"})
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Mark every test with its tier (module docstring)."""
+    for item in items:
+        module = item.module.__name__.rsplit(".", 1)[-1] if item.module else ""
+        fixtures = set(getattr(item, "fixturenames", ()))
+        if module in LIVE_MODULES or fixtures & LIVE_FIXTURES:
+            item.add_marker(pytest.mark.live)
+        if module in ROOT_MODULES:
+            item.add_marker(pytest.mark.root)

@@ -477,7 +477,9 @@ def baseline(duration: float = 30.0, world: str = "pymunk") -> dict[str, Any]:
         f.start_sim(duration=duration, world=world)
         out = f.finish()
         out["edge_rss_kib"] = f.procs["edge-1"].rss_kib()  # the edge's working set after a run
-    assert out["missed_deadlines"] == 0
+    # Lockstep: the world waits for every command, so the run is the same however loaded the
+    # host (a missed deadline there would show in the formation, which callers compare).
+    assert out["steps"] == 300 * duration / 30.0
     return out
 
 

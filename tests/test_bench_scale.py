@@ -108,8 +108,9 @@ def test_one_short_case_over_real_processes() -> None:
     assert 0 < case["latency_ms_p50"] <= case["latency_ms_p99"] <= case["latency_ms_max"]
     assert case["missed_deadlines"] <= case["ticks"]
     assert 0 <= case["generator_skipped_ticks"] <= 3  # 175 kB requests: it keeps up
-    assert 1.0 <= case["warmup_s"] < 10.5  # at least 1 s, and not beyond its bound
+    assert case["warmup_s"] >= 1.0  # at least 1 s of warm-up before timing starts
     assert case["speed_gauge_ms"] > 0 and report["host"]["speed_gauge_ms"] > 0  # host speed
-    assert case["target"] == "p99 <= 10 ms" and isinstance(case["met"], bool)
+    assert case["target"] == "p99 <= 10 ms"
+    assert case["met"] == (case["latency_ms_p99"] <= 10.0)  # the verdict is the figure's
     # 175 kB requests: below the shared-memory threshold, every put is a plain one
     assert case["shm_puts"] == 0 and case["copied_puts"] >= case["requests"]

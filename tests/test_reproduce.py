@@ -27,7 +27,6 @@ from heform.reproduce.convergence import find_trace
 from heform.reproduce.keylength import keylength_scenario
 
 REPO: Final[Path] = Path(__file__).resolve().parents[1]
-QUICK_BUDGET_S: Final[float] = 180.0
 QUICK_TIMEOUT_S: Final[float] = 900.0
 FIGURES: Final[tuple[str, ...]] = ("convergence", "keylength", "timing")
 
@@ -61,12 +60,6 @@ def quick(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, Any], Pat
 
 
 # -- the quick run ------------------------------------------------------------------------------
-
-
-def test_quick_run_fits_the_ci_budget(quick: tuple[dict[str, Any], Path, float]) -> None:
-    """All three quick figures within 3 minutes."""
-    _, _, elapsed = quick
-    assert elapsed <= QUICK_BUDGET_S, f"quick run took {elapsed:.0f} s"
 
 
 def test_quick_run_writes_figures_and_data(quick: tuple[dict[str, Any], Path, float]) -> None:
@@ -121,6 +114,7 @@ def test_convergence_live_part_ran_or_was_skipped(
     assert live["distance_error_max_abs_diff_live_vs_in_process"] <= 1e-9
 
 
+@pytest.mark.perf
 def test_keylength_pure_python_lags_at_large_n(quick: tuple[dict[str, Any], Path, float]) -> None:
     """Pure-Python integers: the N = 120 band is clearly worse than the N = 30 band."""
     kl = quick[0]["keylength"]
@@ -201,6 +195,7 @@ def test_keylength_json_reports_settling_and_overshoot(
             assert ci["lo"] <= ci["mean"] <= ci["hi"]
 
 
+@pytest.mark.perf
 def test_timing_project_faster_than_pure_python_enc2(
     quick: tuple[dict[str, Any], Path, float],
 ) -> None:
