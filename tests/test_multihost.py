@@ -170,7 +170,8 @@ def test_formation_across_namespaced_hosts(tmp_path: Path) -> None:
                            for e in _events(events))  # fmt: skip
 
             wait_until(lambda: seen("ready"), 60, "observer connected across the bridge")
-            edge = f.spawn("edge-1", ["edge", "--connect", endpoint, "--log-level", "INFO"])
+            edge = f.spawn("edge-1", ["edge", "--connect", endpoint, "--log-level", "INFO",
+                                      "--signing-key", str(f.signing_key)])  # fmt: skip
             wait_until(lambda: seen("token", "edge-1/alive") or not edge.alive(), 60, "edge")
             assert edge.alive(), edge.tail()
             for i in range(3):
