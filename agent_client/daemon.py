@@ -35,17 +35,14 @@ from protocol import keys as K
 from protocol import sim_messages as S
 from protocol.auth import ReplyType, TrustedEdges
 from protocol.codec import decode, encode, encode_chunks
-from protocol.control import dataflow as df
 from protocol.control.law import AgentLaw, AgentMeasurement, PlainAgentController
+from protocol.convert import eval_keys_to_wire, inputs_to_wire, outputs_from_wire
 from protocol.crypto.params import ParamSet, get_preset
 from protocol.crypto.rng import CryptoRng
 from protocol.messages import (
-    EVAL_KEY_ORDER,
     EdgeInput,
     EdgeSpec,
     ErrorMessage,
-    EstimatorInput,
-    EvalKeys,
     Register,
     RegisterAck,
     StepRequest,
@@ -55,8 +52,6 @@ from protocol.messages import (
 from protocol.wire import (
     ErrorCode,
     ProtocolError,
-    block_from_ciphertext,
-    ciphertext_from_block,
     step_request_bytes,
     wire_width,
 )
@@ -109,55 +104,6 @@ RESYNC_CODES: Final[frozenset[ErrorCode]] = frozenset(
 
 class RegistrationError(RuntimeError):
     """No edge acknowledged the registration in time, or an edge refused it."""
-
-
-# -- wire <-> ciphertext objects ---------------------------------------------------------------
-
-
-def eval_keys_to_wire(keys: df.EvalKeys) -> EvalKeys:
-    """The agent's Enc2 gain keys as wire blocks."""
-    return EvalKeys(**{name: block_from_ciphertext(getattr(keys, name)) for name in EVAL_KEY_ORDER})
-
-
-def inputs_to_wire(inputs: Sequence[df.EdgeInput]) -> tuple[EdgeInput, ...]:
-    """One step's per-edge ciphertexts as wire models."""
-    out = []
-    for e in inputs:
-        est = None
-        if e.estimator is not None:
-            s = e.estimator
-            est = EstimatorInput(
-                y=block_from_ciphertext(s.y),
-                mu=block_from_ciphertext(s.mu),
-                xi=block_from_ciphertext(s.xi),
-            )
-        out.append(
-            EdgeInput(
-                edge=e.edge,
-                z=block_from_ciphertext(e.z),
-                z_inv=block_from_ciphertext(e.z_inv),
-                e=block_from_ciphertext(e.e),
-                estimator=est,
-            )
-        )
-    return tuple(out)
-
-
-def outputs_from_wire(result: StepResult, param_set: str) -> list[df.EdgeOutput]:
-    """The edge's result blocks as ciphertext objects (kind, shape and set checked)."""
-
-    def enc(block: Any, shape: tuple[int, ...]) -> Any:
-        return ciphertext_from_block(block, param_set, "enc", shape)
-
-    return [
-        df.EdgeOutput(
-            edge=o.edge,
-            gradient=enc(o.gradient, (2,)),
-            compensation=None if o.compensation is None else enc(o.compensation, (2,)),
-            xi_next=None if o.xi_next is None else enc(o.xi_next, ()),
-        )
-        for o in result.edges
-    ]
 
 
 def agent_rng(agent_id: int, *, insecure_key_seed: int | None, key_seed: bytes | None) -> CryptoRng:
@@ -854,7 +800,7 @@ class AgentDaemon:
         rejected = False
         if result is not None and time.monotonic() <= deadline:
             try:
-                u = self.agent.finish(outputs_from_wire(result, self.params.name), private)
+                u = self.agent.finish(outputs_from_wire(result.edges, self.params.name), private)
             except (ResultRejected, ProtocolError, ValueError) as exc:
                 # Never applied: u, ξ̄̄ and μ̂ stay where they were; the step counts as lost.
                 rejected = True

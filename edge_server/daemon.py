@@ -38,10 +38,9 @@ from protocol import keys as K
 from protocol.auth import EdgeSigner, ReplyType, format_public_key
 from protocol.codec import decode, encode, error_reply
 from protocol.control import dataflow as df
+from protocol.convert import eval_keys_from_wire, inputs_from_wire, outputs_to_wire
 from protocol.crypto import kernels
 from protocol.messages import (
-    EVAL_KEY_ORDER,
-    EdgeOutput,
     EdgeStatus,
     ErrorMessage,
     Register,
@@ -50,11 +49,8 @@ from protocol.messages import (
     StepResult,
 )
 from protocol.wire import (
-    CiphertextBlock,
     ErrorCode,
     ProtocolError,
-    block_from_ciphertext,
-    ciphertext_from_block,
     context_for,
 )
 
@@ -78,57 +74,6 @@ DEFAULT_DRAIN_S: Final[float] = 5.0
 METRICS_WINDOW: Final[int] = 100_000
 # Log a one-line load summary this often (seconds).
 SUMMARY_PERIOD_S: Final[float] = 10.0
-
-
-# -- wire <-> ciphertext objects ---------------------------------------------------------------
-
-
-def eval_keys_from_wire(reg: Register) -> df.EvalKeys:
-    """The four Enc2 gain keys of a Register as ciphertext objects (entries checked < q)."""
-    blocks = {name: getattr(reg.eval_keys, name) for name in EVAL_KEY_ORDER}
-    return df.EvalKeys(
-        **{n: ciphertext_from_block(b, reg.param_set, "enc2", ()) for n, b in blocks.items()}
-    )
-
-
-def _enc(block: CiphertextBlock, ps: str, shape: tuple[int, ...] = ()) -> Any:
-    """An Enc ciphertext of the expected parameter set and message shape."""
-    return ciphertext_from_block(block, ps, "enc", shape)
-
-
-def inputs_from_wire(req: StepRequest, param_set: str) -> list[df.EdgeInput]:
-    """The step's per-edge ciphertexts as the evaluator's input objects."""
-    out: list[df.EdgeInput] = []
-    for e in req.edges:
-        est = None
-        if e.estimator is not None:
-            s = e.estimator
-            est = df.EstimatorInput(
-                y=_enc(s.y, param_set), mu=_enc(s.mu, param_set), xi=_enc(s.xi, param_set)
-            )
-        out.append(
-            df.EdgeInput(
-                edge=e.edge,
-                z=ciphertext_from_block(e.z, param_set, "enc2", (2,)),  # type: ignore[arg-type]
-                z_inv=ciphertext_from_block(e.z_inv, param_set, "enc2", ()),  # type: ignore[arg-type]
-                e=_enc(e.e, param_set),
-                estimator=est,
-            )
-        )
-    return out
-
-
-def outputs_to_wire(outputs: list[df.EdgeOutput]) -> tuple[EdgeOutput, ...]:
-    """The evaluator's result ciphertexts as wire models."""
-    return tuple(
-        EdgeOutput(
-            edge=o.edge,
-            gradient=block_from_ciphertext(o.gradient),
-            compensation=None if o.compensation is None else block_from_ciphertext(o.compensation),
-            xi_next=None if o.xi_next is None else block_from_ciphertext(o.xi_next),
-        )
-        for o in outputs
-    )
 
 
 def check_step_against(req: StepRequest, edges: dict[str, bool], param_set: str) -> None:
@@ -172,7 +117,7 @@ def compute_result(req: StepRequest, keys: df.EvalKeys, param_set: str, edge_id:
     from protocol.evaluate import evaluate_step
 
     ctx = context_for(param_set)
-    inputs = inputs_from_wire(req, param_set)
+    inputs = inputs_from_wire(req.edges, param_set)
     t0 = time.perf_counter()
     outputs = evaluate_step(ctx, keys, inputs)
     eval_ms = 1000.0 * (time.perf_counter() - t0)
@@ -250,7 +195,7 @@ def _process_main(conn: Any, edge_id: str, cache_size: int) -> None:
         try:
             if reg_raw is not None:
                 reg = decode(reg_raw, Register)
-                keys[ksid] = (eval_keys_from_wire(reg), reg.param_set)
+                keys[ksid] = (eval_keys_from_wire(reg.eval_keys, reg.param_set), reg.param_set)
                 while len(keys) > cache_size:
                     keys.popitem(last=False)
             entry = keys.get(ksid)
@@ -671,7 +616,7 @@ class EdgeDaemon:
             param_set=reg.param_set,
             edges=edges,
             raw=task.payload,
-            keys=eval_keys_from_wire(reg) if old is None else old.keys,
+            keys=eval_keys_from_wire(reg.eval_keys, reg.param_set) if old is None else old.keys,
         )
         new = self.cache.put(key, record)
         with self._known_lock:

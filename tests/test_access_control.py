@@ -26,7 +26,6 @@ zenoh = pytest.importorskip("zenoh")
 from live_fleet import assert_converged, fleet_dir, wait_until  # noqa: E402
 from test_forged_replies import forged_result  # noqa: E402
 
-from agent_client.daemon import eval_keys_to_wire, inputs_to_wire  # noqa: E402
 from agent_client.encrypted import EncryptedAgent  # noqa: E402
 from agent_client.trust import write_trust_file  # noqa: E402
 from edge_server.signing import create_signing_key  # noqa: E402
@@ -36,6 +35,7 @@ from protocol import sim_messages as S  # noqa: E402
 from protocol.auth import format_public_key  # noqa: E402
 from protocol.codec import decode, encode  # noqa: E402
 from protocol.control.scenario import paper_scenario  # noqa: E402
+from protocol.convert import eval_keys_to_wire, inputs_to_wire  # noqa: E402
 from protocol.crypto.params import get_preset  # noqa: E402
 from protocol.crypto.rng import CryptoRng  # noqa: E402
 from protocol.messages import ErrorMessage, StepRequest, key_set_id  # noqa: E402

@@ -25,7 +25,6 @@ from agent_client.daemon import (  # noqa: E402
     SimLink,
     agent_rng,
     auto_pool_capacity,
-    eval_keys_to_wire,
     run_agent,
 )
 from agent_client.encrypted import EncryptedAgent  # noqa: E402
@@ -44,6 +43,7 @@ from protocol import sim_messages as S  # noqa: E402
 from protocol.auth import EdgeSigner, format_public_key  # noqa: E402
 from protocol.codec import decode, encode  # noqa: E402
 from protocol.control.scenario import paper_scenario  # noqa: E402
+from protocol.convert import eval_keys_to_wire  # noqa: E402
 from protocol.crypto.params import get_preset  # noqa: E402
 from protocol.crypto.rng import CryptoRng  # noqa: E402
 from protocol.messages import (  # noqa: E402
@@ -252,10 +252,13 @@ class LosesFirstCopyEdge(AckOnlyEdge):
         super().__init__(session, fleet)
 
     def _on_register(self, sample: zenoh.Sample) -> None:
-        from edge_server.daemon import eval_keys_from_wire
+        from protocol.convert import eval_keys_from_wire
 
         reg = decode(sample.payload.to_bytes(), Register)
-        self.keys[reg.key_set_id] = (eval_keys_from_wire(reg), reg.param_set)
+        self.keys[reg.key_set_id] = (
+            eval_keys_from_wire(reg.eval_keys, reg.param_set),
+            reg.param_set,
+        )
         super()._on_register(sample)
 
     def _on_step(self, sample: zenoh.Sample) -> None:

@@ -23,18 +23,20 @@ from agent_client.daemon import (  # noqa: E402
     AgentConfig,
     AgentDaemon,
     EdgeClient,
-    eval_keys_to_wire,
-    inputs_to_wire,
-    outputs_from_wire,
 )
 from agent_client.encrypted import EncryptedAgent  # noqa: E402
-from edge_server.daemon import outputs_to_wire  # noqa: E402
 from edge_server.signing import create_signing_key, load_signing_key  # noqa: E402
 from heform.supervisor import free_port, port_accepting, wait_for  # noqa: E402
 from protocol import keys as K  # noqa: E402
 from protocol.auth import EdgeSigner  # noqa: E402
 from protocol.codec import decode, encode  # noqa: E402
 from protocol.control.scenario import paper_scenario  # noqa: E402
+from protocol.convert import (  # noqa: E402
+    eval_keys_to_wire,
+    inputs_to_wire,
+    outputs_from_wire,
+    outputs_to_wire,
+)
 from protocol.crypto.params import get_preset  # noqa: E402
 from protocol.crypto.rng import CryptoRng  # noqa: E402
 from protocol.evaluate import evaluate_step  # noqa: E402
@@ -202,7 +204,7 @@ def test_registered_step_decrypts_to_the_in_process_result(agent: HandAgent) -> 
     reply = agent.request(payload, 1)
     assert isinstance(reply, StepResult), reply
     assert reply.edge_id == "edge-a" and reply.seq == 1 and reply.eval_ms > 0
-    u_edge = agent.agent.finish(outputs_from_wire(reply, "paper"), private)
+    u_edge = agent.agent.finish(outputs_from_wire(reply.edges, "paper"), private)
     assert agent.agent.decrypt_errors == 0
     # The edge is deterministic: the same ciphertexts evaluated here give the same bytes.
     local = outputs_to_wire(evaluate_step(agent.agent.ctx, agent.agent.eval_keys, inputs))
@@ -391,7 +393,7 @@ def test_process_pool_serves_correct_results(
             payload, _, private = client.step_payload(seq=seq)
             reply = client.request(payload, seq)
             assert isinstance(reply, StepResult), reply
-            client.agent.finish(outputs_from_wire(reply, "paper"), private)
+            client.agent.finish(outputs_from_wire(reply.edges, "paper"), private)
         assert client.agent.decrypt_errors == 0
     finally:
         if client is not None:

@@ -132,12 +132,13 @@ def test_the_edge_flags_reach_the_config() -> None:
 
 zenoh = pytest.importorskip("zenoh")
 
-from agent_client.daemon import EdgeClient, eval_keys_to_wire, inputs_to_wire  # noqa: E402
+from agent_client.daemon import EdgeClient  # noqa: E402
 from agent_client.encrypted import EncryptedAgent  # noqa: E402
 from heform.supervisor import free_port, port_accepting, wait_for  # noqa: E402
 from protocol import keys as K  # noqa: E402
 from protocol.codec import encode  # noqa: E402
 from protocol.control.scenario import paper_scenario  # noqa: E402
+from protocol.convert import eval_keys_to_wire, inputs_to_wire  # noqa: E402
 from protocol.crypto.params import get_preset  # noqa: E402
 from protocol.crypto.rng import CryptoRng  # noqa: E402
 from protocol.messages import (  # noqa: E402

@@ -30,13 +30,13 @@ zenoh = pytest.importorskip("zenoh")
 
 from live_fleet import Fleet, assert_converged, baseline, fleet_dir  # noqa: E402
 
-from agent_client.daemon import eval_keys_to_wire, inputs_to_wire  # noqa: E402
 from agent_client.encrypted import EncryptedAgent  # noqa: E402
 from edge_server.limits import EDGE_RX_MAX_MESSAGE_BYTES  # noqa: E402
 from edge_server.replicas import peek_seq  # noqa: E402
 from protocol import keys as K  # noqa: E402
 from protocol.codec import decode, encode  # noqa: E402
 from protocol.control.scenario import paper_scenario  # noqa: E402
+from protocol.convert import eval_keys_to_wire, inputs_to_wire  # noqa: E402
 from protocol.crypto.params import get_preset  # noqa: E402
 from protocol.crypto.rng import CryptoRng  # noqa: E402
 from protocol.messages import (  # noqa: E402

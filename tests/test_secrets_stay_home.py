@@ -33,7 +33,6 @@ zenoh = pytest.importorskip("zenoh")
 
 from live_fleet import assert_converged, fleet_dir  # noqa: E402
 
-from agent_client.daemon import eval_keys_to_wire  # noqa: E402
 from agent_client.encrypted import EncryptedAgent  # noqa: E402
 from agent_client.keyfile import KeyThenFreshRng, read_seed  # noqa: E402
 from protocol import keys as K  # noqa: E402
@@ -43,6 +42,7 @@ from protocol.codec import decode  # noqa: E402
 from protocol.control.encoding import Encoding  # noqa: E402
 from protocol.control.quantizers import quantize_log  # noqa: E402
 from protocol.control.scenario import build_scenario  # noqa: E402
+from protocol.convert import eval_keys_to_wire  # noqa: E402
 from protocol.crypto.params import get_preset  # noqa: E402
 from protocol.messages import key_set_id  # noqa: E402
 from protocol.wire import CiphertextBlock, WireModel  # noqa: E402

@@ -198,10 +198,10 @@ class SimAgent:
         """Key, evaluation keys, one encrypted step, registration with the edge."""
         import zenoh
 
-        from agent_client.daemon import eval_keys_to_wire, inputs_to_wire
         from agent_client.encrypted import EncryptedAgent
         from protocol import keys as K
         from protocol.codec import encode
+        from protocol.convert import eval_keys_to_wire, inputs_to_wire
         from protocol.crypto.params import get_preset
         from protocol.crypto.rng import CryptoRng
         from protocol.messages import EdgeSpec, Register, key_set_id

@@ -169,8 +169,8 @@ def _auth_and_check_us(
     The result is encoded as the edge sends it; the checks run on the step's decryptions (the
     expected integers are computed in prepare either way: a few integer products per edge).
     """
-    from edge_server.daemon import outputs_to_wire
     from protocol.codec import encode
+    from protocol.convert import outputs_to_wire
     from protocol.messages import StepResult
 
     data = encode(

@@ -21,21 +21,18 @@ from protocol.codec import encode
 from protocol.control import dataflow as df
 from protocol.control.law import AgentMeasurement
 from protocol.control.scenario import paper_scenario
+from protocol.convert import eval_keys_to_wire, inputs_to_wire
 from protocol.crypto.params import get_preset
 from protocol.messages import (
-    EVAL_KEY_ORDER,
     MAX_AGENT_ID,
-    EdgeInput,
     EdgeSpec,
-    EstimatorInput,
-    EvalKeys,
     Register,
     StepRequest,
     StepResult,
     key_set_id,
     parse_edge_label,
 )
-from protocol.wire import ProtocolError, block_from_ciphertext, ciphertext_from_block
+from protocol.wire import ProtocolError, ciphertext_from_block
 
 #: the triangle agent every test agent imitates: tail of "1-2" (estimating), head of "3-1"
 LAW_AGENT: Final = 0
@@ -88,9 +85,7 @@ class SuiteAgent:
         self.estimating = {
             self._to_wire[e.label]: e.estimating and scenario.estimator for e in self.enc.law.edges
         }
-        self.eval_keys = EvalKeys(
-            **{n: block_from_ciphertext(getattr(self.enc.eval_keys, n)) for n in EVAL_KEY_ORDER}
-        )
+        self.eval_keys = eval_keys_to_wire(self.enc.eval_keys)
         self.key_set_id = key_set_id(self.eval_keys)
         self.register_msg = Register(
             agent_id=agent_id,
@@ -131,26 +126,11 @@ class SuiteAgent:
             key_set_id=self.key_set_id,
             seq=seq,
             mode=self.enc.mode,
-            edges=tuple(self._input_to_wire(e) for e in inputs),
+            edges=tuple(
+                w.model_copy(update={"edge": self._to_wire[w.edge]}) for w in inputs_to_wire(inputs)
+            ),
         )
         return PreparedStep(seq, self.enc.mode, request, encode(request), private)
-
-    def _input_to_wire(self, e: df.EdgeInput) -> EdgeInput:
-        est = None
-        if e.estimator is not None:
-            s = e.estimator
-            est = EstimatorInput(
-                y=block_from_ciphertext(s.y),
-                mu=block_from_ciphertext(s.mu),
-                xi=block_from_ciphertext(s.xi),
-            )
-        return EdgeInput(
-            edge=self._to_wire[e.edge],
-            z=block_from_ciphertext(e.z),
-            z_inv=block_from_ciphertext(e.z_inv),
-            e=block_from_ciphertext(e.e),
-            estimator=est,
-        )
 
     def verify(self, step: PreparedStep, result: StepResult) -> None:
         """Decrypt ``result`` and compare every integer with the exact product (else raise)."""

@@ -34,6 +34,7 @@ class ZeroSource(Protocol):
         """``count`` blocks Enc(0_{l(N+1)}), shape (count, l·(N+1), N+1)."""
         ...
 
+
 __all__ = ["SecretContext", "SecretKey", "ZeroSource", "secret_context_for"]
 
 
@@ -184,7 +185,6 @@ class SecretContext(Context):
         # (storage limbs are canonical, so the canonical result fits them back exactly)
         nz[...] = self.ring.muladd_small(nz, self._gadget_b, m_col)
         return o
-
 
 
 _secret_contexts: dict[str, SecretContext] = {}
