@@ -6,7 +6,6 @@ import argparse
 import logging
 import sys
 import threading
-import warnings
 from pathlib import Path
 from typing import Final
 
@@ -167,11 +166,6 @@ def run(args: argparse.Namespace) -> int:
 
     retain_freed_buffers()  # the agent encrypts step after step: keep freed buffers
     setup_logging(args.log_level, f"agent[{args.id}]")
-    # protocol.crypto.ring reduces mod 2^64 by letting uint64 scalars wrap, on purpose; numpy
-    # warns about every such scalar, which would flood the log.
-    warnings.filterwarnings(
-        "ignore", "overflow encountered", RuntimeWarning, "protocol.crypto.ring"
-    )
     stop = threading.Event()
     install_stop_handlers(stop, log)
     try:

@@ -6,7 +6,6 @@ import argparse
 import logging
 import sys
 import threading
-import warnings
 from pathlib import Path
 from typing import Final
 
@@ -87,11 +86,6 @@ def run(args: argparse.Namespace) -> int:
     from runtime.zenoh_config import ZenohConfigError, ZenohOptions, open_session
 
     setup_logging(args.log_level, f"edge[{args.edge_id}]")
-    # protocol.crypto.ring reduces mod 2^64 by letting uint64 scalars wrap, on purpose; numpy
-    # warns about every such scalar, which would flood the log.
-    warnings.filterwarnings(
-        "ignore", "overflow encountered", RuntimeWarning, "protocol.crypto.ring"
-    )
     stop = threading.Event()
     install_stop_handlers(stop, log)
     if args.workers < 1 or args.cache_size < 1 or args.status_period <= 0:

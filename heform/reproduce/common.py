@@ -13,7 +13,6 @@ import math
 import os
 import sys
 import time
-import warnings
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import IO, Any, Final
@@ -89,8 +88,6 @@ def quiet() -> None:
     """Silence what the runs would otherwise print many times over (kept in the summaries)."""
     # The agents log the demonstration-parameter note and noise-watch warnings per agent.
     logging.getLogger("heform").setLevel(logging.ERROR)
-    # The limb ring's uint64 wraparound arithmetic is intentional; numpy flags it as overflow.
-    warnings.filterwarnings("ignore", category=RuntimeWarning, module=r"protocol\.crypto\..*")
 
 
 def pyplot() -> Any:

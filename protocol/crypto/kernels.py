@@ -218,7 +218,7 @@ def _compile() -> dict[str, Callable[..., Any]]:
                     for j in range(K):
                         acc[j] += qk[j]
                     continue
-                ge = c > 0
+                ge = bool(c > 0)
                 if not ge:
                     ge = True  # equal to q unless a limb from the top says otherwise
                     for j in range(K - 1, -1, -1):
