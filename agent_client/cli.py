@@ -146,9 +146,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Generate the key, register, run the control loop, write metrics on exit."""
-    from agent_client.daemon import AgentConfig, AgentDaemon, RegistrationError, SimLink, run_agent
+    from agent_client.config import AgentConfig
+    from agent_client.daemon import AgentDaemon, run_agent
+    from agent_client.edge_client import RegistrationError
     from agent_client.faults import faults_from_args
     from agent_client.keyfile import KeyFileError
+    from agent_client.sim_link import SimLink
     from protocol.control.graphs import GraphError
     from protocol.control.scenario import ScenarioError
     from protocol.crypto.errors import CryptoError

@@ -20,25 +20,27 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final, Literal
 
 import numpy as np
 import numpy.typing as npt
 
+from agent_client.config import (
+    AgentConfig,
+    agent_rng,
+    auto_pool_capacity,
+    trusted_edges,
+)
+from agent_client.edge_client import EdgeClient, RegistrationError
 from agent_client.encrypted import EncryptedAgent, ResultRejected
-from agent_client.faults import FaultConfig, fault_stats, wrap
-from agent_client.trust import TrustFileError
+from agent_client.sim_link import SimLink
 from protocol import keys as K
-from protocol import sim_messages as S
-from protocol.auth import ReplyType, TrustedEdges
-from protocol.codec import decode, encode, encode_chunks
-from protocol.control.law import AgentLaw, AgentMeasurement, PlainAgentController
+from protocol.codec import encode, encode_chunks
+from protocol.control.law import AgentMeasurement, PlainAgentController
 from protocol.convert import eval_keys_to_wire, inputs_to_wire, outputs_from_wire
 from protocol.crypto.params import ParamSet, get_preset
-from protocol.crypto.rng import CryptoRng
 from protocol.messages import (
     EdgeInput,
     EdgeSpec,
@@ -53,44 +55,24 @@ from protocol.wire import (
     ErrorCode,
     ProtocolError,
     step_request_bytes,
-    wire_width,
 )
+from runtime.stats import percentile
 
 if TYPE_CHECKING:
     import zenoh
 
-    from protocol.control.scenario import Scenario
     from runtime.rerun_sink import RerunSink
 
 log = logging.getLogger("heform.agent")
 
-OnDeadline = Literal["hold", "stop"]
-
-DEFAULT_FLEET: Final[str] = "default"
-# Real time: the command must be out before the next measurement (Ts = 100 ms); leave 10 %.
-REALTIME_DEADLINE_FRACTION: Final[float] = 0.9
-# Lockstep: the world waits for us, so the deadline only guards against a vanished edge.
-LOCKSTEP_DEADLINE_MS: Final[float] = 5000.0
-# Registration: first wait for the ack, doubling per attempt up to the cap, within a total bound.
-REGISTER_FIRST_WAIT_S: Final[float] = 0.5
-REGISTER_MAX_WAIT_S: Final[float] = 4.0
-DEFAULT_REGISTER_TIMEOUT_S: Final[float] = 30.0
 # A step unanswered this long is published again (doubling), when the deadline leaves room
 # for it (lockstep's 5 s, not real time's 90 ms): no reply at all means it was lost.
 RESEND_AFTER_S: Final[float] = 1.0
 # Re-registrations + retries one step may cost before it counts as failed.
 MAX_STEP_ATTEMPTS: Final[int] = 3
-# Granularity of every wait: how fast SIGINT/SIGTERM is noticed at worst.
-POLL_S: Final[float] = 0.05
-#: round trips on a made-up measurement between registering and declaring the agent ready:
-#: the first two large puts of a zenoh session and the edge's first requests pay one-off
-#: costs (buffers, routes, first calls) of 50–150 ms on a loaded 2-core host
-WARM_UP_ROUNDS: Final[int] = 2
 WARM_UP_TIMEOUT_S: Final[float] = 5.0
 #: per-step μ̂ kept for the metrics JSON (an hour at 10 Hz; longer runs keep the first hour)
 TRACE_MAX_STEPS: Final[int] = 36_000
-#: log the first unauthenticated reply, then one in this many (a forger must not flood the log)
-UNAUTHENTICATED_LOG_EVERY: Final[int] = 100
 # Microseconds since the epoch start the sequence: a restarted agent (same key file, same key
 # set) continues above every seq the edge has seen, with no state kept on disk.
 SEQ_CLOCK_NS_PER_SEQ: Final[int] = 1000
@@ -100,425 +82,6 @@ RE_REGISTER_CODES: Final[frozenset[ErrorCode]] = frozenset(
 RESYNC_CODES: Final[frozenset[ErrorCode]] = frozenset(
     {ErrorCode.STALE_SEQ, ErrorCode.DUPLICATE_SEQ}
 )
-
-
-class RegistrationError(RuntimeError):
-    """No edge acknowledged the registration in time, or an edge refused it."""
-
-
-def agent_rng(agent_id: int, *, insecure_key_seed: int | None, key_seed: bytes | None) -> CryptoRng:
-    """The agent's random stream: from its key file, fresh from the OS, or (insecure) a seed.
-
-    The default is the OS: nothing public, not the world seed nor the agent id, determines a
-    key. With ``insecure_key_seed`` the stream is the one ``heform simulate
-    --insecure-key-seed`` gives agent ``agent_id`` (root.spawn per agent in order): anyone who
-    knows the seed rebuilds the secret key, so it is for tests and demonstrations only.
-    Results never need it: decryptions are exact, so a run's integers do not depend on the key.
-    """
-    if key_seed is not None:
-        from agent_client.keyfile import KeyThenFreshRng
-
-        return KeyThenFreshRng(key_seed)
-    if insecure_key_seed is not None:
-        root = CryptoRng.from_seed(insecure_key_seed)
-        rng = root.spawn("agent-0")
-        for j in range(1, agent_id + 1):
-            rng = root.spawn(f"agent-{j}")
-        return rng
-    return CryptoRng()
-
-
-def trusted_edges(config: AgentConfig) -> TrustedEdges | None:
-    """The edge keys this agent obeys (None only with insecure_accept_unsigned).
-
-    ValueError (a TrustFileError for a bad file) when no key is given: an agent that acted on
-    any reply on the bus could be steered by anyone who can publish there.
-    """
-    keys = list(config.trusted_edge_keys)
-    if config.trust_file is not None:
-        from agent_client.trust import load_trust_file
-
-        keys += list(load_trust_file(config.trust_file).keys)
-    if keys:
-        return TrustedEdges.of(keys)
-    if config.insecure_accept_unsigned:
-        log.warning(
-            "agent %d: INSECURE: acting on unsigned edge replies; anyone on the bus can steer"
-            " this robot (tests only)",
-            config.agent_id,
-        )
-        return None
-    raise TrustFileError(
-        "no trusted edge key: pass --trust FILE (heform up writes one; heform edge"
-        " --signing-key PATH writes PATH.pub) or, for tests only, --insecure-accept-unsigned"
-    )
-
-
-def percentile(values: Sequence[float], q: float) -> float | None:
-    """The q-th percentile (nearest rank), None without samples."""
-    if not values:
-        return None
-    s = sorted(values)
-    return float(s[max(0, min(len(s) - 1, round(q / 100.0 * (len(s) - 1))))])
-
-
-# -- the edge-bus client ---------------------------------------------------------------------
-
-
-@dataclass
-class _Mailbox:
-    """Replies from the edge, matched to the request that is waiting for them."""
-
-    cond: threading.Condition = field(default_factory=threading.Condition)
-    results: dict[int, StepResult] = field(default_factory=dict)
-    errors: dict[int | None, ErrorMessage] = field(default_factory=dict)
-    acks: dict[str, RegisterAck] = field(default_factory=dict)
-    waiting: set[int] = field(default_factory=set)
-    late: int = 0
-    late_errors: int = 0
-    rejected: int = 0
-    #: replies dropped unread: no signature, or not a trusted edge's for this request
-    unauthenticated: int = 0
-    resent: int = 0
-
-
-class EdgeClient:
-    """An agent's end of the edge bus: register, send steps, receive results and errors."""
-
-    def __init__(
-        self,
-        session: zenoh.Session,
-        fleet: str,
-        agent_id: int,
-        faults: FaultConfig | None = None,
-        *,
-        largest_step_bytes: int = 0,
-        trusted: TrustedEdges | None = None,
-        key_set_id: str | None = None,
-    ) -> None:
-        import zenoh
-
-        from agent_client.shm import ShmPublisher, ShmPutter
-
-        self.fleet = K.validate_fleet(fleet)
-        self.agent_id = agent_id
-        # None: unsigned replies accepted (insecure_accept_unsigned); else only signed ones.
-        self.trusted = trusted
-        self.key_set_id = key_set_id
-        self.box = _Mailbox()
-        # Replies first: our subscriptions reach the router before our first request does.
-        self._subs = [
-            session.declare_subscriber(K.result_key(fleet, agent_id), self._on_result),
-            session.declare_subscriber(K.error_key(fleet, agent_id), self._on_error),
-            session.declare_subscriber(K.register_ack_key(fleet, agent_id), self._on_ack),
-        ]
-        opts = {
-            "congestion_control": zenoh.CongestionControl.BLOCK,
-            "reliability": zenoh.Reliability.RELIABLE,
-        }
-        # Large messages go through a shared-memory buffer of ours (agent_client/shm.py).
-        self.shm = ShmPutter(largest_step_bytes)
-        # express: send at once instead of waiting to fill a batch (halves the round trip here).
-        self._raw_step_pub = ShmPublisher(
-            session.declare_publisher(K.step_key(fleet, agent_id), express=True, **opts), self.shm
-        )
-        # The faults model a lossy control loop: warm-up steps go around them (raw_step_pub).
-        self._step_pub = wrap(self._raw_step_pub, faults)  # --drop-rate / --delay-ms, if asked
-        self._reg_pub = ShmPublisher(
-            session.declare_publisher(K.register_key(fleet, agent_id), **opts), self.shm
-        )
-
-    # -- callbacks (zenoh threads) --------------------------------------------------------------
-    def _signed(
-        self,
-        sample: zenoh.Sample,
-        payload: bytes,
-        msg_type: ReplyType,
-        key_sets: tuple[str | None, ...],
-        seq: int | None,
-    ) -> bool:
-        """True if a trusted edge signed this reply to this agent's request; else count it."""
-        trusted = self.trusted
-        if trusted is None:
-            return True
-        att = None if sample.attachment is None else sample.attachment.to_bytes()
-        for ksid in key_sets:
-            if trusted.verify(att, self.fleet, msg_type, self.agent_id, ksid, seq, payload):
-                return True
-        with self.box.cond:
-            self.box.unauthenticated += 1
-            count = self.box.unauthenticated
-        if count == 1 or count % UNAUTHENTICATED_LOG_EVERY == 0:
-            log.warning(
-                "dropped %s %s reply (%s; seq %s): not signed by a trusted edge",
-                count, msg_type, "no signature" if att is None else "bad signature", seq,
-            )  # fmt: skip
-        return False
-
-    def _on_result(self, sample: zenoh.Sample) -> None:
-        payload = sample.payload.to_bytes()
-        try:
-            res = decode(payload, StepResult)
-            if res.agent_id != self.agent_id:
-                raise ProtocolError(ErrorCode.MALFORMED, "result for another agent")
-        except ProtocolError as exc:
-            with self.box.cond:
-                self.box.rejected += 1
-            log.warning("rejected a result: %s", exc)
-            return
-        if not self._signed(sample, payload, "result", (self.key_set_id,), res.seq):
-            return
-        with self.box.cond:
-            if res.seq in self.box.waiting:
-                self.box.results[res.seq] = res
-                self.box.cond.notify_all()
-            else:
-                self.box.late += 1  # after its deadline, or a second edge's duplicate
-
-    def _on_error(self, sample: zenoh.Sample) -> None:
-        payload = sample.payload.to_bytes()
-        try:
-            err = decode(payload, ErrorMessage)
-        except ProtocolError as exc:
-            log.warning("rejected an error message: %s", exc)
-            return
-        # An edge names the request's key set, or none if it could not read one.
-        if not self._signed(sample, payload, "error", (self.key_set_id, None), err.seq):
-            return
-        with self.box.cond:
-            if err.seq is not None and err.seq not in self.box.waiting:
-                # e.g. STALE_SEQ for a step given up at its deadline and superseded at the edge
-                self.box.late_errors += 1
-                return
-            self.box.errors[err.seq] = err
-            self.box.cond.notify_all()
-
-    def _on_ack(self, sample: zenoh.Sample) -> None:
-        payload = sample.payload.to_bytes()
-        try:
-            ack = decode(payload, RegisterAck)
-        except ProtocolError as exc:
-            log.warning("rejected a register ack: %s", exc)
-            return
-        if ack.agent_id != self.agent_id or not self._signed(
-            sample, payload, "register_ack", (ack.key_set_id,), None
-        ):
-            return
-        with self.box.cond:
-            self.box.acks[ack.key_set_id] = ack
-            self.box.cond.notify_all()
-
-    # -- requests ----------------------------------------------------------------------------
-    def register(
-        self,
-        payload: bytes,
-        ksid: str,
-        *,
-        timeout_s: float,
-        stop: threading.Event | None = None,
-    ) -> RegisterAck:
-        """Publish Register until an ack for ``ksid`` arrives (bounded waits, bounded total)."""
-        deadline = time.monotonic() + timeout_s
-        wait = REGISTER_FIRST_WAIT_S
-        attempt = 0
-        with self.box.cond:
-            self.box.acks.pop(ksid, None)
-            self.box.errors.pop(None, None)
-        while True:
-            attempt += 1
-            self._reg_pub.put(payload)
-            until = min(deadline, time.monotonic() + wait)
-            with self.box.cond:
-                while True:
-                    ack = self.box.acks.pop(ksid, None)
-                    if ack is not None:
-                        log.info(
-                            "registered key set %s… with edge %s (attempt %d)",
-                            ksid[:12],
-                            ack.edge_id,
-                            attempt,
-                        )
-                        return ack
-                    err = self.box.errors.pop(None, None)
-                    if err is not None:
-                        raise RegistrationError(
-                            f"edge refused registration: {err.code.value}: {err.message}"
-                        )
-                    left = until - time.monotonic()
-                    if left <= 0 or (stop is not None and stop.is_set()):
-                        break
-                    self.box.cond.wait(min(left, POLL_S))
-            if stop is not None and stop.is_set():
-                raise RegistrationError("interrupted while registering")
-            if time.monotonic() >= deadline:
-                raise RegistrationError(
-                    f"no edge acknowledged the registration within {timeout_s:g} s"
-                    f" ({attempt} attempts)"
-                )
-            log.info("no register ack after %.1f s; retrying", wait)
-            wait = min(REGISTER_MAX_WAIT_S, 2 * wait)
-
-    def request(
-        self,
-        payload: bytes | Sequence[bytes | memoryview],
-        seq: int,
-        *,
-        until: float,
-        stop: threading.Event | None = None,
-        resend_after: float | None = None,
-        faults: bool = True,
-    ) -> StepResult | ErrorMessage | None:
-        """Publish a step and wait until ``until`` (monotonic) for its result or error.
-
-        With ``resend_after`` the same step (same seq) is published again after that many
-        seconds of silence, then after twice as long, and so on: a request lost in a replica
-        handover is answered by the new owner instead of costing the whole deadline. The edge
-        computes a seq once; DUPLICATE_SEQ for a re-sent seq only says it is under way.
-        ``payload`` may be the pieces of :func:`protocol.codec.encode_chunks`; ``faults=False``
-        sends around the injected faults (warm-up steps).
-        """
-        pub = self._step_pub if faults else self._raw_step_pub
-        with self.box.cond:
-            self.box.waiting.add(seq)
-        resent = 0
-        wait = resend_after
-        next_send = None if wait is None else time.monotonic() + wait
-        try:
-            self._send(pub, payload)
-            with self.box.cond:
-                while True:
-                    res = self.box.results.pop(seq, None)
-                    if res is not None:
-                        return res
-                    err = self.box.errors.pop(seq, None)
-                    if err is not None and not (resent and err.code is ErrorCode.DUPLICATE_SEQ):
-                        return err
-                    now = time.monotonic()
-                    left = until - now
-                    if left <= 0 or (stop is not None and stop.is_set()):
-                        return None
-                    if next_send is not None and wait is not None and now >= next_send:
-                        resent += 1
-                        self.box.resent += 1
-                        log.info("seq %d: no reply after %.1f s; sending it again", seq, wait)
-                        self._send(pub, payload)
-                        wait *= 2
-                        next_send = now + wait
-                        continue
-                    step = left if next_send is None else min(left, next_send - now)
-                    self.box.cond.wait(min(step, POLL_S))
-        finally:
-            with self.box.cond:
-                self.box.waiting.discard(seq)
-                self.box.results.pop(seq, None)
-
-    def _send(self, pub: Any, payload: bytes | Sequence[bytes | memoryview]) -> None:
-        """One put: pieces straight to the plain publisher, one ``bytes`` to the fault injector.
-
-        A delayed put is sent after the next step has been encoded, so it must own its bytes
-        rather than refer to the encoder's arrays.
-        """
-        if pub is self._raw_step_pub:
-            pub.put(payload)
-        else:
-            pub.put(payload if isinstance(payload, bytes) else b"".join(payload))
-
-    def close(self) -> None:
-        """Undeclare everything."""
-        for entity in (*self._subs, self._step_pub, self._reg_pub):
-            with contextlib.suppress(Exception):
-                entity.undeclare()
-
-
-# -- the agent -----------------------------------------------------------------------------------
-
-
-#: the zero pool holds this many steps' Enc2 blocks by default: the next step's are ready
-#: when its measurement arrives, and one step more absorbs a late filler
-AUTO_POOL_STEPS: Final[int] = 2
-#: ... unless that is more memory than this (N = 120, paper modulus: 4.4 MB per block)
-AUTO_POOL_MAX_BYTES: Final[int] = 64 * 1024 * 1024
-
-
-def auto_pool_capacity(law: AgentLaw, params: ParamSet, requested: int | None) -> int:
-    """Zero-pool blocks for an agent: ``requested``, or (None) two steps' worth within 64 MiB.
-
-    Precomputing the encryptions of zero in the idle part of each period takes about two
-    thirds of ``prepare`` off the step's critical path. On a loaded host, where every agent
-    gets its measurement at the same instant, that is the burst that makes deadlines late.
-    """
-    if requested is not None:
-        return requested
-    per_step = 3 * len(law.edges)
-    block = wire_width(params.q) * params.rows * (params.n + 1)  # bytes of one stored Enc2
-    fits = AUTO_POOL_MAX_BYTES // max(1, block)
-    return max(0, min(AUTO_POOL_STEPS * per_step, fits))
-
-
-@dataclass(frozen=True)
-class AgentConfig:
-    """Settings of one agent daemon (``agent_id`` 0-based, as on the wire)."""
-
-    agent_id: int
-    fleet: str = DEFAULT_FLEET
-    graph: str = "triangle"
-    mu: tuple[str, ...] | None = None
-    preset: str = "paper"
-    mode: Literal["evolve", "refresh"] = "evolve"
-    estimator: bool = True
-    on_deadline: OnDeadline = "hold"
-    deadline_ms: float | None = None
-    lockstep: bool = False
-    ts: float = 0.1
-    #: the world seed: picks the graph of ``rigid:N`` (as heform sim --seed); never the keys
-    seed: int = 0
-    #: keys from this public seed instead of the OS: anyone can rebuild them (tests only)
-    insecure_key_seed: int | None = None
-    key_file: Path | None = None
-    #: trust file of the edge keys whose signed replies this agent acts on (agent_client/trust)
-    trust_file: Path | None = None
-    #: raw 32-byte edge public keys trusted besides the trust file's
-    trusted_edge_keys: tuple[bytes, ...] = ()
-    #: act on unsigned replies too: anyone on the bus can then steer the robot (tests only)
-    insecure_accept_unsigned: bool = False
-    #: compare each decryption with the integer the agent expects (the edge's work, in the
-    #: clear, done again); range and noise checks run either way
-    verify: bool = True
-    register_timeout_s: float = DEFAULT_REGISTER_TIMEOUT_S
-    #: Enc2 zero blocks precomputed between steps; None: :data:`AUTO_POOL_STEPS` steps' worth
-    pool_capacity: int | None = None
-    #: round trips made (and thrown away) before the agent declares itself ready
-    warm_up_rounds: int = WARM_UP_ROUNDS
-    metrics_out: Path | None = None
-    faults: FaultConfig | None = None
-
-    @property
-    def deadline_s(self) -> float:
-        """Measurement-to-command deadline in seconds."""
-        if self.deadline_ms is not None:
-            return self.deadline_ms / 1000.0
-        if self.lockstep:
-            return LOCKSTEP_DEADLINE_MS / 1000.0
-        return REALTIME_DEADLINE_FRACTION * self.ts
-
-    def scenario(self) -> Scenario:
-        """The scenario this agent's law is taken from (only agent_law(agent_id) is used)."""
-        from protocol.control.law import ControlGains
-        from protocol.control.scenario import build_scenario
-
-        s = build_scenario(
-            self.graph,
-            None if self.mu is None else list(self.mu),
-            gains=ControlGains(ts=self.ts),
-            estimator=self.estimator,
-            seed=self.seed,
-        )
-        if not 0 <= self.agent_id < s.graph.n_agents:
-            raise ValueError(
-                f"agent id {self.agent_id} outside 0..{s.graph.n_agents - 1} for graph"
-                f" {s.graph.name!r}"
-            )
-        return s
 
 
 @dataclass
@@ -911,7 +474,7 @@ class AgentDaemon:
             "noise_bits_used_max": self.agent.noise_bits_used_max,
             "noise_bits_budget": math.log2(self.params.L / 2),
             "predicted_first_wrong_decryption_step": watch.predicted_failure_step(),
-            "faults": fault_stats(self.edge._step_pub),
+            "faults": self.edge.fault_stats(),
             "mu_hat_trace": {
                 "edges": [self.labels[k] for k in sorted(self.agent.mu_hat())],
                 "t": [t for t, _ in m.mu_hat_trace],
@@ -929,6 +492,12 @@ class AgentDaemon:
         tmp.write_text(json.dumps(self.summary(), indent=1, sort_keys=True))
         tmp.replace(path)
 
+    def __enter__(self) -> AgentDaemon:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
     def close(self) -> None:
         """Release the edge client, the liveliness watch and token, and the agent's pool."""
         for entity in (self._alive_token, self._edge_watch):
@@ -937,125 +506,6 @@ class AgentDaemon:
                     entity.undeclare()
         self.edge.close()
         self.agent.close()
-
-
-# -- the sim link ------------------------------------------------------------------------------
-
-
-@dataclass
-class _Inbox:
-    """Newest measurement not yet handled, the sim's end-of-run flag."""
-
-    cond: threading.Condition = field(default_factory=threading.Condition)
-    latest: tuple[S.Measurement, float] | None = None
-    done: bool = False
-    done_t: int = 0
-    rejected: int = 0
-
-
-class SimLink:
-    """The robot's own sensor/actuator wire: measurements in, commands out (``heform-sim/**``)."""
-
-    def __init__(self, session: zenoh.Session, fleet: str, robot: int) -> None:
-        import zenoh
-
-        self.fleet = S.check_fleet(fleet)
-        self.robot = robot
-        self.inbox = _Inbox()
-        self.answered_t: int = -1
-        self._answers: dict[int, bytes] = {}
-        self._answers_lock = threading.Lock()
-        self._cmd_pub = session.declare_publisher(
-            S.command_key(fleet, robot),
-            congestion_control=zenoh.CongestionControl.BLOCK,
-            reliability=zenoh.Reliability.RELIABLE,
-            express=True,
-        )
-        self._subs = [
-            session.declare_subscriber(S.measurement_key(fleet, robot), self._on_measurement),
-            session.declare_subscriber(S.status_key(fleet), self._on_status),
-        ]
-
-    def _on_measurement(self, sample: zenoh.Sample) -> None:
-        received = time.perf_counter()
-        try:
-            m = S.decode_as(sample.payload.to_bytes(), S.Measurement)
-            if m.robot != self.robot:
-                raise S.SimMessageError(f"measurement for robot {m.robot}")
-        except S.SimMessageError as exc:
-            with self.inbox.cond:
-                self.inbox.rejected += 1
-            log.warning("rejected a measurement: %s", exc)
-            return
-        with self._answers_lock:
-            answer = self._answers.get(m.t)
-        if answer is not None:
-            self._cmd_pub.put(answer)  # the sim re-sent t: same command, controller not stepped
-            return
-        with self.inbox.cond:
-            newest = self.inbox.latest
-            if m.t > self.answered_t and (newest is None or m.t > newest[0].t):
-                self.inbox.latest = (m, received)
-                self.inbox.cond.notify_all()
-
-    def _on_status(self, sample: zenoh.Sample) -> None:
-        try:
-            st = S.decode_as(sample.payload.to_bytes(), S.SimStatus)
-        except S.SimMessageError:
-            return
-        if st.done:
-            with self.inbox.cond:
-                self.inbox.done = True
-                self.inbox.done_t = st.t
-                self.inbox.cond.notify_all()
-
-    def next_measurement(
-        self, stop: threading.Event, timeout_s: float | None = None
-    ) -> tuple[S.Measurement, float] | None:
-        """The newest unhandled measurement; None on stop, end of run or timeout."""
-        until = None if timeout_s is None else time.monotonic() + timeout_s
-        with self.inbox.cond:
-            while True:
-                item = self.inbox.latest
-                if item is not None:
-                    self.inbox.latest = None
-                    return item
-                if self.inbox.done or stop.is_set():
-                    return None
-                left = POLL_S if until is None else min(POLL_S, until - time.monotonic())
-                if left <= 0:
-                    return None
-                self.inbox.cond.wait(left)
-
-    @property
-    def done(self) -> bool:
-        """The sim announced the end of the run."""
-        with self.inbox.cond:
-            return self.inbox.done
-
-    def send(self, t: int, u: npt.NDArray[np.float64], status: S.CommandStatus) -> None:
-        """Publish the command for step t and remember it for re-sent measurements."""
-        cmd = S.Command(robot=self.robot, t=t, vx=float(u[0]), vy=float(u[1]), status=status)
-        payload = S.encode(cmd)
-        with self._answers_lock:
-            self._answers = {t: payload}  # only the current step can be re-sent
-        with self.inbox.cond:
-            self.answered_t = max(self.answered_t, t)
-        self._cmd_pub.put(payload)
-
-    def leave(self) -> None:
-        """Tell the sim this robot stops (also the acknowledgement of the end of the run)."""
-        with self.inbox.cond:
-            t = max(0, self.answered_t, self.inbox.done_t)
-        with self._answers_lock:
-            self._answers = {}
-        self._cmd_pub.put(S.encode(S.Command(robot=self.robot, t=t, status="stop")))
-
-    def close(self) -> None:
-        """Undeclare everything."""
-        for entity in (*self._subs, self._cmd_pub):
-            with contextlib.suppress(Exception):
-                entity.undeclare()
 
 
 def run_agent(daemon: AgentDaemon, link: SimLink) -> None:

@@ -9,12 +9,13 @@ import threading
 from pathlib import Path
 from typing import Final
 
+from protocol.keys import DEFAULT_FLEET
+
 NAME: Final[str] = "edge"
 HELP: Final[str] = "Run the edge server: evaluate agents' encrypted control laws over Zenoh."
 
 # Flag defaults (the daemon's EdgeConfig uses the same values; kept here so that building the
 # CLI parser does not import the protocol stack).
-DEFAULT_FLEET: Final[str] = "default"
 DEFAULT_EDGE_ID: Final[str] = "edge-1"
 DEFAULT_WORKERS: Final[int] = 2
 DEFAULT_CACHE_SIZE: Final[int] = 256

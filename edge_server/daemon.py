@@ -40,6 +40,7 @@ from protocol.codec import decode, encode, error_reply
 from protocol.control import dataflow as df
 from protocol.convert import eval_keys_from_wire, inputs_from_wire, outputs_to_wire
 from protocol.crypto import kernels
+from protocol.keys import DEFAULT_FLEET
 from protocol.messages import (
     EdgeStatus,
     ErrorMessage,
@@ -53,6 +54,7 @@ from protocol.wire import (
     ProtocolError,
     context_for,
 )
+from runtime.stats import percentile
 
 if TYPE_CHECKING:
     import zenoh
@@ -61,7 +63,6 @@ log = logging.getLogger("heform.edge")
 
 PoolKind = Literal["thread", "process"]
 
-DEFAULT_FLEET: Final[str] = "default"
 DEFAULT_EDGE_ID: Final[str] = "edge-1"
 DEFAULT_WORKERS: Final[int] = 2
 DEFAULT_CACHE_SIZE: Final[int] = 256
@@ -311,15 +312,6 @@ def _cpu_seconds() -> float:
 
     kids = resource.getrusage(resource.RUSAGE_CHILDREN)
     return round(time.process_time() + kids.ru_utime + kids.ru_stime, 3)
-
-
-def percentile(values: list[float], q: float) -> float | None:
-    """The q-th percentile (nearest rank on sorted samples), None for no samples."""
-    if not values:
-        return None
-    s = sorted(values)
-    rank = max(0, min(len(s) - 1, round(q / 100.0 * (len(s) - 1))))
-    return float(s[rank])
 
 
 # -- the daemon --------------------------------------------------------------------------------

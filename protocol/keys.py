@@ -70,6 +70,8 @@ __all__ = [
 ]
 
 PREFIX: Final = "heform"
+#: the fleet every command uses unless told otherwise (both buses, every program)
+DEFAULT_FLEET: Final = "default"
 #: key chunks must not contain '/', '*', '$', '?' or '#' (Zenoh wildcards and reserved chars)
 FLEET_PATTERN: Final = r"^[A-Za-z0-9_-]{1,64}$"
 _FLEET_RE: Final = re.compile(FLEET_PATTERN)

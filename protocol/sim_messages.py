@@ -30,6 +30,7 @@ import msgpack
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from protocol.control.law import AgentMeasurement
+from protocol.keys import DEFAULT_FLEET  # the sim link shares the edge bus's fleet name
 
 __all__ = [
     "COMMAND_STATUSES",
@@ -63,7 +64,6 @@ __all__ = [
 
 VERSION: Final[int] = 1
 SIM_PREFIX: Final[str] = "heform-sim"
-DEFAULT_FLEET: Final[str] = "default"
 # A measurement of 1000 neighbours is ~30 KB; anything much larger is not ours.
 MAX_MESSAGE_BYTES: Final[int] = 256 * 1024
 # Robot ids and steps must fit a signed 64-bit msgpack integer.

@@ -19,14 +19,8 @@ import pytest
 
 zenoh = pytest.importorskip("zenoh")
 
-from agent_client.daemon import (  # noqa: E402
-    AgentConfig,
-    AgentDaemon,
-    SimLink,
-    agent_rng,
-    auto_pool_capacity,
-    run_agent,
-)
+from agent_client.config import AgentConfig, agent_rng, auto_pool_capacity  # noqa: E402
+from agent_client.daemon import AgentDaemon, run_agent  # noqa: E402
 from agent_client.encrypted import EncryptedAgent  # noqa: E402
 from agent_client.keyfile import (  # noqa: E402
     KeyFileError,
@@ -34,6 +28,7 @@ from agent_client.keyfile import (  # noqa: E402
     load_or_create,
     read_seed,
 )
+from agent_client.sim_link import SimLink  # noqa: E402
 from agent_client.trust import write_trust_file  # noqa: E402
 from edge_server.signing import create_signing_key  # noqa: E402
 from heform.inprocess import EncryptedController  # noqa: E402
@@ -282,7 +277,8 @@ class LosesFirstCopyEdge(AckOnlyEdge):
 def test_a_lost_step_is_sent_again_within_a_long_deadline(session: zenoh.Session) -> None:
     # Lockstep's 5 s deadline: a step lost on the way (a replica handover) is re-sent after
     # RESEND_AFTER_S of silence and answered, instead of costing the deadline.
-    from agent_client.daemon import LOCKSTEP_DEADLINE_MS, RESEND_AFTER_S
+    from agent_client.config import LOCKSTEP_DEADLINE_MS
+    from agent_client.daemon import RESEND_AFTER_S
 
     fleet = "resend"
     fake = LosesFirstCopyEdge(session, fleet)
@@ -378,7 +374,7 @@ def test_warm_up_round_trips_change_nothing_and_precede_the_token(
 
 
 def test_the_cli_default_warm_up_is_the_agents() -> None:
-    import agent_client.daemon as D
+    import agent_client.config as D
     from agent_client import cli as command
 
     assert (
@@ -478,7 +474,7 @@ def test_register_without_an_edge_times_out(session: zenoh.Session) -> None:
     )
     daemon = AgentDaemon(session, cfg)
     try:
-        from agent_client.daemon import RegistrationError
+        from agent_client.edge_client import RegistrationError
 
         t0 = time.monotonic()
         with pytest.raises(RegistrationError, match="no edge acknowledged"):

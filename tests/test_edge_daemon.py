@@ -19,11 +19,9 @@ import pytest
 
 zenoh = pytest.importorskip("zenoh")
 
-from agent_client.daemon import (  # noqa: E402
-    AgentConfig,
-    AgentDaemon,
-    EdgeClient,
-)
+from agent_client.config import AgentConfig  # noqa: E402
+from agent_client.daemon import AgentDaemon  # noqa: E402
+from agent_client.edge_client import EdgeClient  # noqa: E402
 from agent_client.encrypted import EncryptedAgent  # noqa: E402
 from edge_server.signing import create_signing_key, load_signing_key  # noqa: E402
 from heform.supervisor import free_port, port_accepting, wait_for  # noqa: E402

@@ -132,7 +132,7 @@ def test_the_edge_flags_reach_the_config() -> None:
 
 zenoh = pytest.importorskip("zenoh")
 
-from agent_client.daemon import EdgeClient  # noqa: E402
+from agent_client.edge_client import EdgeClient  # noqa: E402
 from agent_client.encrypted import EncryptedAgent  # noqa: E402
 from heform.supervisor import free_port, port_accepting, wait_for  # noqa: E402
 from protocol import keys as K  # noqa: E402

@@ -289,7 +289,7 @@ def test_a_default_heform_up_run_has_keys_no_public_seed_rebuilds(tmp_path: Path
     agent ids) gives any agent's key set, two runs on the same seed have different key sets,
     and the measurements stay off the edge bus.
     """
-    from agent_client.daemon import agent_rng
+    from agent_client.config import agent_rng
     from heform.supervisor import free_port
 
     rec = Recorder()

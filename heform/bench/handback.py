@@ -197,7 +197,8 @@ def run(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace, logs: Path) -> int:
     import zenoh
 
-    from agent_client.daemon import AgentConfig, AgentDaemon
+    from agent_client.config import AgentConfig
+    from agent_client.daemon import AgentDaemon
     from edge_server.replicas import rendezvous_owner
     from edge_server.signing import create_signing_key
     from heform.supervisor import free_port, port_accepting

@@ -24,6 +24,7 @@ no missed deadline for 30 agents at 10 Hz.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import heapq
 import json
 import math
@@ -224,7 +225,7 @@ class SimAgent:
                 edges=tuple(EdgeSpec(edge=e.label, estimating=e.estimating) for e in law.edges),
             )
         )
-        from agent_client.daemon import EdgeClient
+        from agent_client.edge_client import EdgeClient
 
         client = EdgeClient(self.session, self.fleet, self.agent_id)
         try:
@@ -346,10 +347,14 @@ class SimAgent:
             check = not self.decrypt_checked
             self.decrypt_checked = True
         if check:
-            from agent_client.daemon import outputs_from_wire
+            from agent_client.encrypted import ResultRejected
+            from protocol.convert import outputs_from_wire
 
             before = self.agent.decrypt_errors
-            self.agent.finish(outputs_from_wire(res, self.agent.params.name), self.private)
+            with contextlib.suppress(ResultRejected):  # counted as decrypt errors below
+                self.agent.finish(
+                    outputs_from_wire(res.edges, self.agent.params.name), self.private
+                )
             self.decrypt_errors = self.agent.decrypt_errors - before
 
     def _on_error(self, _sample: Any) -> None:
@@ -369,7 +374,7 @@ class SimAgent:
 
 
 def _percentile(values: list[float], q: float) -> float | None:
-    from agent_client.daemon import percentile
+    from runtime.stats import percentile
 
     return percentile(values, q)
 

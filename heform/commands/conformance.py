@@ -13,7 +13,7 @@ NAME: Final[str] = "conformance"
 HELP: Final[str] = "Run the protocol conformance suite against a live edge over Zenoh."
 
 # Kept here so that building the CLI parser does not import the protocol stack.
-DEFAULT_FLEET: Final[str] = "conformance"
+SUITE_FLEET: Final[str] = "conformance"
 DEFAULT_TIMEOUT_S: Final[float] = 10.0
 DEFAULT_PARAM_SET: Final[str] = "paper"
 DEFAULT_AGENT_BASE: Final[int] = 1000
@@ -36,8 +36,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="zenoh JSON5 configuration file; --connect overrides its endpoints",
     )  # fmt: skip
     parser.add_argument(
-        "--fleet", default=DEFAULT_FLEET,
-        help=f"fleet whose edge is tested (default {DEFAULT_FLEET})",
+        "--fleet", default=SUITE_FLEET,
+        help=f"fleet whose edge is tested (default {SUITE_FLEET})",
     )  # fmt: skip
     parser.add_argument(
         "--timeout", type=float, default=DEFAULT_TIMEOUT_S, metavar="S",

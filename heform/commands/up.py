@@ -135,7 +135,7 @@ def aggregate(
     edge_labels: tuple[str, ...],
 ) -> dict[str, Any]:
     """The run's metrics: ``heform simulate --json``'s keys plus latency and deadlines."""
-    from agent_client.daemon import percentile
+    from runtime.stats import percentile
 
     present = [a for a in agents if a is not None]
     mu: dict[str, float] = {}
@@ -346,7 +346,6 @@ def run(args: argparse.Namespace) -> int:
         Supervisor,
         SupervisorError,
         free_port,
-        install_stop_handlers,
         port_accepting,
         tcp_endpoint,
     )
@@ -355,6 +354,7 @@ def run(args: argparse.Namespace) -> int:
     from protocol.control.scenario import ScenarioError, build_scenario
     from protocol.crypto.errors import CryptoError
     from protocol.crypto.params import get_preset
+    from runtime.process import install_stop_handlers
     from runtime.rerun_sink import RerunModeError
     from runtime.zenoh_config import ZenohConfigError, ZenohOptions, open_session
 
