@@ -20,25 +20,24 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
-import multiprocessing as mp
 import queue
 import threading
 import time
-from collections import OrderedDict, deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final, Literal
 
 from edge_server.cache import RegistrationCache
 from edge_server.limits import DEFAULT_RATE_BURST, DEFAULT_RATE_PER_S, AgentRateLimiter
+from edge_server.metrics import EdgeMetrics
 from edge_server.replicas import ReplicaSet, peek_seq
 from edge_server.signing import load_or_create_signing_key, peek_key_set_id
+from edge_server.workers import InlineWorker, ProcessWorker, Registration, Task
 from protocol import keys as K
 from protocol.auth import EdgeSigner, ReplyType, format_public_key
 from protocol.codec import decode, encode, error_reply
-from protocol.control import dataflow as df
-from protocol.convert import eval_keys_from_wire, inputs_from_wire, outputs_to_wire
+from protocol.convert import eval_keys_from_wire
 from protocol.crypto import kernels
 from protocol.keys import DEFAULT_FLEET
 from protocol.messages import (
@@ -47,14 +46,12 @@ from protocol.messages import (
     Register,
     RegisterAck,
     StepRequest,
-    StepResult,
 )
 from protocol.wire import (
     ErrorCode,
     ProtocolError,
-    context_for,
 )
-from runtime.stats import percentile
+from runtime.stats import fmt
 
 if TYPE_CHECKING:
     import zenoh
@@ -71,8 +68,6 @@ DEFAULT_STATUS_PERIOD_S: Final[float] = 1.0
 MAX_QUEUE: Final[int] = 4096
 # Shutdown: how long in-flight and queued work may take before the rest is refused.
 DEFAULT_DRAIN_S: Final[float] = 5.0
-# Per-step metrics kept for percentiles (a ring buffer; older samples fall out).
-METRICS_WINDOW: Final[int] = 100_000
 # Log a one-line load summary this often (seconds).
 SUMMARY_PERIOD_S: Final[float] = 10.0
 
@@ -111,207 +106,6 @@ def check_step_against(req: StepRequest, edges: dict[str, bool], param_set: str)
                 ErrorCode.MALFORMED,
                 f"no estimator inputs on edge {e.edge}, which was registered as estimating",
             )
-
-
-def compute_result(req: StepRequest, keys: df.EvalKeys, param_set: str, edge_id: str) -> StepResult:
-    """The pure edge step: ciphertexts in, result ciphertexts out (no key, no plaintext)."""
-    from protocol.evaluate import evaluate_step
-
-    ctx = context_for(param_set)
-    inputs = inputs_from_wire(req.edges, param_set)
-    t0 = time.perf_counter()
-    outputs = evaluate_step(ctx, keys, inputs)
-    eval_ms = 1000.0 * (time.perf_counter() - t0)
-    return StepResult(
-        agent_id=req.agent_id,
-        seq=req.seq,
-        edge_id=edge_id,
-        eval_ms=eval_ms,
-        edges=outputs_to_wire(outputs),
-    )
-
-
-# -- workers -----------------------------------------------------------------------------------
-
-
-@dataclass
-class Registration:
-    """What the edge keeps per (agent, key set): the Register bytes and the decoded keys."""
-
-    agent_id: int
-    key_set_id: str
-    param_set: str
-    edges: dict[str, bool]
-    raw: bytes
-    keys: df.EvalKeys
-
-
-@dataclass
-class Task:
-    """One request handed from a subscriber callback to a dispatcher thread."""
-
-    kind: Literal["register", "step"]
-    agent_id: int  # from the key expression: the identity the router's ACL vouches for
-    payload: bytes
-    received: float = field(default_factory=time.perf_counter)
-    seq: int | None = None  # a step's seq as peeked at intake (None: unreadable)
-    arrival: int = 0  # intake order of steps
-
-
-class InlineWorker:
-    """Evaluate in the dispatcher thread itself."""
-
-    def __init__(self, edge_id: str) -> None:
-        self.edge_id = edge_id
-
-    def step(self, reg: Registration, req: StepRequest, payload: bytes) -> bytes:
-        """Encoded StepResult for a checked request."""
-        try:
-            return encode(compute_result(req, reg.keys, reg.param_set, self.edge_id))
-        except ProtocolError as exc:
-            # Block checks (wrong set, bad shape, entry >= q) know no seq: the reply needs it.
-            raise ProtocolError(exc.code, exc.message, seq=req.seq, agent_id=req.agent_id) from None
-
-    def close(self) -> None:
-        """Nothing to release."""
-
-
-def _process_main(conn: Any, edge_id: str, cache_size: int) -> None:
-    """Worker process: (key set, Register bytes or None, step bytes) in → result bytes out."""
-    import signal
-
-    # The parent handles SIGINT/SIGTERM and stops workers through the pipe.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    kernels.warm_up()
-    keys: OrderedDict[str, tuple[df.EvalKeys, str]] = OrderedDict()
-    while True:
-        try:
-            msg = conn.recv()
-        except (EOFError, OSError):
-            return
-        if msg is None:
-            return
-        ksid, reg_raw, payload = msg
-        try:
-            if reg_raw is not None:
-                reg = decode(reg_raw, Register)
-                keys[ksid] = (eval_keys_from_wire(reg.eval_keys, reg.param_set), reg.param_set)
-                while len(keys) > cache_size:
-                    keys.popitem(last=False)
-            entry = keys.get(ksid)
-            if entry is None:
-                conn.send(("need_keys", None))
-                continue
-            keys.move_to_end(ksid)
-            req = decode(payload, StepRequest, check_entries=False)
-            result = compute_result(req, entry[0], entry[1], edge_id)
-            conn.send(("ok", encode(result)))
-        except ProtocolError as exc:
-            conn.send(("error", (exc.code.value, exc.message)))
-        except Exception as exc:  # report, never die: the parent answers INTERNAL
-            text = f"internal error ({type(exc).__name__})"
-            conn.send(("error", (ErrorCode.INTERNAL.value, text)))
-
-
-class ProcessWorker:
-    """One worker process behind a pipe; remembers which key sets it holds."""
-
-    def __init__(self, edge_id: str, cache_size: int) -> None:
-        ctx = mp.get_context("spawn")  # fork would copy zenoh's threads into the child
-        self._conn, child = ctx.Pipe()
-        self.cache_size = cache_size
-        self.proc = ctx.Process(
-            target=_process_main, args=(child, edge_id, cache_size), daemon=True
-        )
-        self.proc.start()
-        child.close()
-        self._held: OrderedDict[str, None] = OrderedDict()
-
-    def step(self, reg: Registration, req: StepRequest, payload: bytes) -> bytes:
-        """Encoded StepResult, sending the Register along when the worker lacks the keys."""
-        for attempt in range(2):
-            send_keys = attempt > 0 or reg.key_set_id not in self._held
-            self._conn.send((reg.key_set_id, reg.raw if send_keys else None, payload))
-            status, value = self._conn.recv()
-            if status == "need_keys":
-                self._held.pop(reg.key_set_id, None)
-                continue
-            self._held[reg.key_set_id] = None
-            self._held.move_to_end(reg.key_set_id)
-            while len(self._held) > self.cache_size:
-                self._held.popitem(last=False)
-            if status == "ok":
-                return value
-            code, message = value
-            raise ProtocolError(ErrorCode(code), message, seq=req.seq, agent_id=req.agent_id)
-        raise ProtocolError(ErrorCode.INTERNAL, "worker lost the keys", seq=req.seq)
-
-    def close(self) -> None:
-        """Stop the worker process."""
-        with contextlib.suppress(OSError, BrokenPipeError):
-            self._conn.send(None)
-        self.proc.join(timeout=5.0)
-        if self.proc.is_alive():
-            self.proc.kill()
-            self.proc.join()
-        self._conn.close()
-
-
-# -- metrics -------------------------------------------------------------------------------
-
-
-@dataclass
-class EdgeMetrics:
-    """Counters and per-step samples (evaluation time, time in the edge, queue depth)."""
-
-    served: int = 0
-    registrations: int = 0
-    superseded: int = 0
-    errors: dict[str, int] = field(default_factory=dict)
-    eval_ms: deque[float] = field(default_factory=lambda: deque(maxlen=METRICS_WINDOW))
-    service_ms: deque[float] = field(default_factory=lambda: deque(maxlen=METRICS_WINDOW))
-    queue_depth_max: int = 0
-    #: requests dropped at intake: over their agent's rate budget (edge_server/limits.py)
-    rate_limited: int = 0
-    lock: threading.Lock = field(default_factory=threading.Lock)
-
-    def error(self, code: str) -> None:
-        """Count one error reply."""
-        with self.lock:
-            self.errors[code] = self.errors.get(code, 0) + 1
-
-    @property
-    def error_total(self) -> int:
-        """All error replies sent."""
-        with self.lock:
-            return sum(self.errors.values())
-
-    def summary(self) -> dict[str, Any]:
-        """JSON-ready figures."""
-        with self.lock:
-            ev, sv = list(self.eval_ms), list(self.service_ms)
-            return {
-                "served": self.served,
-                "registrations": self.registrations,
-                "superseded": self.superseded,
-                "errors": dict(self.errors),
-                "eval_ms_p50": percentile(ev, 50),
-                "eval_ms_p99": percentile(ev, 99),
-                "service_ms_p50": percentile(sv, 50),
-                "service_ms_p99": percentile(sv, 99),
-                "queue_depth_max": self.queue_depth_max,
-                "rate_limited": self.rate_limited,
-                "cpu_s": _cpu_seconds(),
-            }
-
-
-def _cpu_seconds() -> float:
-    """CPU time of this process (every thread) and of its reaped children (worker processes)."""
-    import resource
-
-    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return round(time.process_time() + kids.ru_utime + kids.ru_stime, 3)
 
 
 # -- the daemon --------------------------------------------------------------------------------
@@ -826,14 +620,10 @@ class EdgeDaemon:
                     "served %d, errors %s, eval p50/p99 %s/%s ms, max queue depth %d",
                     s["served"],
                     s["errors"] or 0,
-                    _fmt(s["eval_ms_p50"]),
-                    _fmt(s["eval_ms_p99"]),
+                    fmt(s["eval_ms_p50"]),
+                    fmt(s["eval_ms_p99"]),
                     s["queue_depth_max"],
                 )
-
-
-def _fmt(x: float | None) -> str:
-    return "-" if x is None else f"{x:.2f}"
 
 
 def _eval_ms(result_bytes: bytes) -> float:

@@ -257,7 +257,7 @@ class LosesFirstCopyEdge(AckOnlyEdge):
         super()._on_register(sample)
 
     def _on_step(self, sample: zenoh.Sample) -> None:
-        from edge_server.daemon import compute_result
+        from edge_server.workers import compute_result
         from protocol.messages import ErrorMessage, StepRequest
         from protocol.wire import ErrorCode
 
@@ -306,7 +306,7 @@ class AnsweringEdge(LosesFirstCopyEdge):
     """Answers every step at once (the real edge function, in the test process)."""
 
     def _on_step(self, sample: zenoh.Sample) -> None:
-        from edge_server.daemon import compute_result
+        from edge_server.workers import compute_result
         from protocol.messages import StepRequest
 
         req = decode(sample.payload.to_bytes(), StepRequest)
@@ -708,7 +708,7 @@ class TamperingEdge(AnsweringEdge):
         super().__init__(session, fleet)
 
     def _on_step(self, sample: zenoh.Sample) -> None:
-        from edge_server.daemon import compute_result
+        from edge_server.workers import compute_result
         from protocol.messages import StepRequest
 
         req = decode(sample.payload.to_bytes(), StepRequest)
