@@ -181,6 +181,18 @@ class EdgeDaemon:
         self._arrivals = 0
 
     # -- lifecycle -----------------------------------------------------------------------
+    def __enter__(self) -> EdgeDaemon:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    @property
+    def public_key(self) -> bytes:
+        """The raw Ed25519 key agents pin to trust this edge's replies."""
+        return self.signer.public_key
+
     def start(self) -> None:
         """Workers first, then intake, then the liveliness token (ready means ready)."""
         cfg = self.config
