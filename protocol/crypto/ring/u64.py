@@ -1,9 +1,10 @@
 """Z_{2^k}, k <= 64, on native uint64 wraparound: one ``uint64`` per entry.
 
 Every operation is a ring operation mod 2^64 followed by a mask, and 2^k divides 2^64. numpy
-wraps uint64 arrays silently but warns when two numpy *scalars* overflow (a single
-ciphertext's b and A·sk are scalars): the element-wise operations that wrap on purpose do so
-under ``np.errstate(over="ignore")``.
+wraps uint64 arrays silently but warns when arithmetic on two numpy *scalars* overflows (a
+single ciphertext's b and A·sk are scalars): where an element-wise operation meets two
+scalars it wraps under ``np.errstate(over="ignore")``, entered only then (it costs about as
+much as the operation itself).
 """
 
 from __future__ import annotations
@@ -61,25 +62,32 @@ class U64Ring(Ring[U64Key, Never]):
         return x.reshape(shape)
 
     def add(self, a: Elems, b: Elems) -> Elems:
-        with np.errstate(over="ignore"):
+        if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+            return (a + b) & self.mask
+        with np.errstate(over="ignore"):  # two scalars (one ciphertext's b and A·sk)
             return (a + b) & self.mask
 
     def sub(self, a: Elems, b: Elems) -> Elems:
+        if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+            return (a - b) & self.mask
         with np.errstate(over="ignore"):
             return (a - b) & self.mask
 
     def mul_small(self, x: Elems, s: I64 | int) -> Elems:
+        # (s_u is an array, so the product is array arithmetic: it wraps without a warning)
         s_u = np.asarray(s, dtype=np.int64).astype(np.uint64)
-        with np.errstate(over="ignore"):
-            return (x * s_u) & self.mask
+        return (x * s_u) & self.mask
 
     def dot(self, a: Elems, key: Elems | I64, small_key: bool) -> Elems:
         k = np.asarray(key).astype(np.uint64) if small_key else key
         return np.matmul(a, k) & self.mask
 
     def muladd_small(self, x: Elems, g: Elems, s: I64 | int) -> Elems:
+        gs = g * np.asarray(s, dtype=np.int64).astype(np.uint64)  # array arithmetic
+        if isinstance(x, np.ndarray) or isinstance(gs, np.ndarray):
+            return (x + gs) & self.mask
         with np.errstate(over="ignore"):
-            return (x + g * np.asarray(s, dtype=np.int64).astype(np.uint64)) & self.mask
+            return (x + gs) & self.mask
 
     def prepare_key(self, key: Elems | I64, small: bool) -> U64Key:
         # Signed small keys wrap to their residues mod 2^64, which is all matmul needs.
