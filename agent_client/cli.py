@@ -52,6 +52,7 @@ def _pool_capacity(text: str) -> int | None:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the agent flags (plus the shared zenoh and rerun flags)."""
     from agent_client.faults import add_fault_arguments
+    from runtime.cli_args import add_common_arguments
     from runtime.rerun_sink import add_rerun_arguments
     from runtime.zenoh_config import add_zenoh_arguments
 
@@ -59,7 +60,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--id", type=int, required=True, metavar="I",
         help="robot index, 0-based as on the wire (the paper's agent 1 is --id 0)",
     )  # fmt: skip
-    parser.add_argument("--fleet", default="default", help="fleet name (default: default)")
     parser.add_argument(
         "--graph", default="triangle", metavar="NAME",
         help="formation graph: triangle, square-diagonal, hexagon or rigid:N (default triangle)",
@@ -134,11 +134,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"encrypted round trips on a made-up measurement after registering, results"
         f" dropped, before declaring the agent ready (default {WARM_UP_ROUNDS}; 0: none)",
     )  # fmt: skip
-    parser.add_argument(
-        "--metrics-out", type=Path, default=None, metavar="FILE",
-        help="write the agent's metrics JSON here on exit",
-    )  # fmt: skip
-    parser.add_argument("--log-level", default="INFO", metavar="LEVEL", help="default INFO")
+    add_common_arguments(parser, metrics_of="the agent")
     add_fault_arguments(parser)
     add_rerun_arguments(parser)
     add_zenoh_arguments(parser)

@@ -9,8 +9,6 @@ import threading
 from pathlib import Path
 from typing import Final
 
-from protocol.keys import DEFAULT_FLEET
-
 NAME: Final[str] = "edge"
 HELP: Final[str] = "Run the edge server: evaluate agents' encrypted control laws over Zenoh."
 
@@ -29,11 +27,10 @@ log = logging.getLogger("heform.edge")
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the edge flags."""
+    from runtime.cli_args import add_common_arguments
     from runtime.zenoh_config import add_zenoh_arguments
 
-    parser.add_argument(
-        "--fleet", default=DEFAULT_FLEET, help=f"fleet name (default {DEFAULT_FLEET})"
-    )
+    add_common_arguments(parser, metrics_of="the edge")
     parser.add_argument(
         "--edge-id", default=DEFAULT_EDGE_ID, metavar="ID",
         help=f"this edge's id in key expressions (default {DEFAULT_EDGE_ID})",
@@ -55,10 +52,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"seconds between EdgeStatus messages (default {DEFAULT_STATUS_PERIOD_S:g})",
     )  # fmt: skip
     parser.add_argument(
-        "--metrics-out", type=Path, default=None, metavar="FILE",
-        help="write the edge's metrics JSON here on exit",
-    )  # fmt: skip
-    parser.add_argument(
         "--signing-key", type=Path, default=None, metavar="PATH",
         help="Ed25519 key that signs every reply (PKCS#8 PEM, 0600; made with PATH.pub if"
         " missing). Default: a fresh key for this run, its public half logged",
@@ -72,7 +65,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--rate-burst", type=int, default=DEFAULT_RATE_BURST, metavar="B",
         help=f"requests an agent id may send at once above its rate (default {DEFAULT_RATE_BURST})",
     )  # fmt: skip
-    parser.add_argument("--log-level", default="INFO", metavar="LEVEL", help="default INFO")
     add_zenoh_arguments(parser)
 
 

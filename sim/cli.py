@@ -27,13 +27,11 @@ STOP_SIGNALS: Final[tuple[signal.Signals, ...]] = (signal.SIGINT, signal.SIGTERM
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the sim flags (plus the shared zenoh and rerun flags)."""
+    from runtime.cli_args import add_fleet_argument
     from runtime.rerun_sink import add_rerun_arguments
     from runtime.zenoh_config import add_zenoh_arguments
 
-    parser.add_argument(
-        "--fleet", default="default", metavar="F",
-        help="fleet name: keys heform-sim/F/** (default: default)",
-    )  # fmt: skip
+    add_fleet_argument(parser, what="fleet name: keys heform-sim/F/**")
     parser.add_argument(
         "--graph", default="triangle", metavar="NAME",
         help="formation graph: triangle, square-diagonal, hexagon or rigid:N (default triangle)",

@@ -26,19 +26,11 @@ log = logging.getLogger("heform.conformance")
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the conformance flags."""
-    parser.add_argument(
-        "--connect", action="append", default=None, metavar="ENDPOINT",
-        help="router endpoint to connect to as a zenoh client, repeatable "
-        "(default tcp/127.0.0.1:7447)",
-    )  # fmt: skip
-    parser.add_argument(
-        "--zenoh-config", default=None, metavar="FILE",
-        help="zenoh JSON5 configuration file; --connect overrides its endpoints",
-    )  # fmt: skip
-    parser.add_argument(
-        "--fleet", default=SUITE_FLEET,
-        help=f"fleet whose edge is tested (default {SUITE_FLEET})",
-    )  # fmt: skip
+    from runtime.cli_args import add_fleet_argument, add_log_level_argument
+    from runtime.zenoh_config import add_zenoh_arguments
+
+    add_zenoh_arguments(parser)
+    add_fleet_argument(parser, SUITE_FLEET, "fleet whose edge is tested")
     parser.add_argument(
         "--timeout", type=float, default=DEFAULT_TIMEOUT_S, metavar="S",
         help=f"bound on every wait for an answer, seconds (default {DEFAULT_TIMEOUT_S:g})",
@@ -68,7 +60,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="replies must be signed by a key in FILE (ed25519:<hex> lines; default: any key,"
         " but a valid signature)",
     )  # fmt: skip
-    parser.add_argument("--log-level", default="WARNING", metavar="LEVEL", help="default WARNING")
+    add_log_level_argument(parser, "WARNING")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -131,8 +123,7 @@ def run(args: argparse.Namespace) -> int:
         concurrent_agents=args.concurrent,
         trusted=trusted,
     )
-    config_file = Path(args.zenoh_config) if args.zenoh_config else None
-    options = ZenohOptions(connect=tuple(args.connect or ()), config_file=config_file)
+    options = ZenohOptions.from_args(args)
     try:
         session = open_session(options, "client", timeout_s=args.timeout)
     except ZenohConfigError as exc:

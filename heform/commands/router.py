@@ -20,12 +20,11 @@ log = logging.getLogger("heform.router")
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the router flags (the shared zenoh flags and a log level)."""
+    from runtime.cli_args import add_log_level_argument
     from runtime.zenoh_config import add_zenoh_arguments
 
     add_zenoh_arguments(parser)
-    parser.add_argument(
-        "--log-level", default="INFO", metavar="LEVEL", help="logging level (default INFO)"
-    )
+    add_log_level_argument(parser)
 
 
 def run(args: argparse.Namespace) -> int:
