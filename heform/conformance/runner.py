@@ -9,8 +9,9 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Final
 
-from heform.conformance.cases import CASES, CaseContext, CaseFailure, SuiteConfig
+from heform.conformance.cases import CASES
 from heform.conformance.client import SuiteLink
+from heform.conformance.context import CaseContext, CaseFailure, SuiteConfig
 from protocol import keys as K
 
 if TYPE_CHECKING:
