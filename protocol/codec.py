@@ -161,7 +161,7 @@ _BIN_BY_REFERENCE: Final[int] = 1 << 16
 _VIEWS_FROM_SIZE: Final[int] = 4 * _MiB
 
 
-def _pack(value: object, packer: msgpack.Packer, out: list[bytes]) -> None:
+def _pack(value: object, packer: msgpack.Packer, out: list[bytes | memoryview]) -> None:
     """Append the msgpack encoding of a plain value to ``out`` as chunks.
 
     The bytes are those of ``msgpack.packb(value, use_bin_type=True, strict_types=True)``; a
@@ -178,9 +178,9 @@ def _pack(value: object, packer: msgpack.Packer, out: list[bytes]) -> None:
         out.append(packer.pack_array_header(len(value)))
         for v in value:
             _pack(v, packer, out)
-    elif type(value) in (bytes, memoryview) and len(value) >= _BIN_BY_REFERENCE:  # type: ignore[arg-type]
+    elif isinstance(value, bytes | memoryview) and len(value) >= _BIN_BY_REFERENCE:
         out.append(b"\xc6" + len(value).to_bytes(4, "big"))  # bin 32: what packb writes here
-        out.append(value)  # type: ignore[arg-type]
+        out.append(value)
     else:
         out.append(packer.pack(value))
 
@@ -203,7 +203,7 @@ def encode_chunks(msg: Message, *, max_size: int | None = None) -> list[bytes | 
     plain = _to_wire(msg, big)
     chunks: list[bytes | memoryview] = []
     if big:
-        _pack(plain, msgpack.Packer(use_bin_type=True, strict_types=True), chunks)  # type: ignore[arg-type]
+        _pack(plain, msgpack.Packer(use_bin_type=True, strict_types=True), chunks)
     else:
         # No large bin: msgpack's own packer in one C call is ≈ 3× faster than _pack.
         chunks.append(msgpack.packb(plain, use_bin_type=True, strict_types=True))

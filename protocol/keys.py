@@ -238,7 +238,7 @@ def parse_agent_key(key: object, fleet: str | None = None) -> AgentKey:
     parts = _split(key, "agent", fleet)
     if len(parts) != 5 or parts[4] not in AGENT_CHANNELS:
         raise _malformed(f"{str(key)[:200]!r} is not a heform agent key")
-    channel: AgentChannel = parts[4]  # type: ignore[assignment]
+    channel: AgentChannel = parts[4]
     return AgentKey(parts[1], _parse_id(parts[3], str(key)), channel)
 
 
@@ -247,7 +247,7 @@ def parse_edge_key(key: object, fleet: str | None = None) -> EdgeKey:
     parts = _split(key, "edge", fleet)
     if len(parts) != 5 or parts[4] not in EDGE_CHANNELS or not _EDGE_ID_RE.match(parts[3]):
         raise _malformed(f"{str(key)[:200]!r} is not a heform edge key")
-    channel: EdgeChannel = parts[4]  # type: ignore[assignment]
+    channel: EdgeChannel = parts[4]
     return EdgeKey(parts[1], parts[3], channel)
 
 
@@ -255,12 +255,11 @@ def expected_type(key: object) -> type[WireModel]:
     """The message class a payload on this agent or edge key must decode to."""
     text = str(key)
     parts = text.split("/")
-    channel = parse_agent_key(text).channel if len(parts) > 2 and parts[2] == "agent" else None
+    channel: str
+    if len(parts) > 2 and parts[2] == "agent":
+        channel = parse_agent_key(text).channel
+    else:
+        channel = parse_edge_key(text).channel
     if channel == "alive":
         raise _malformed("liveliness tokens carry no message")
-    if channel is None:
-        edge_channel = parse_edge_key(text).channel
-        if edge_channel == "alive":
-            raise _malformed("liveliness tokens carry no message")
-        channel = edge_channel
     return MESSAGE_CLASSES[_CHANNEL_TYPE[channel]]

@@ -62,7 +62,7 @@ __all__ = [
     "status_key",
 ]
 
-VERSION: Final[int] = 1
+VERSION: Final = 1
 SIM_PREFIX: Final[str] = "heform-sim"
 # A measurement of 1000 neighbours is ~30 KB; anything much larger is not ours.
 MAX_MESSAGE_BYTES: Final[int] = 256 * 1024

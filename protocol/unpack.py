@@ -77,7 +77,7 @@ class _Reader:
     def length(self, size: int) -> int:
         if size == 1:
             return self.byte()
-        return (_U16 if size == 2 else _U32).unpack(self.take(size))[0]  # type: ignore[no-any-return]
+        return (_U16 if size == 2 else _U32).unpack(self.take(size))[0]
 
     def value(self, depth: int) -> object:
         b = self.byte()

@@ -40,6 +40,7 @@ from pydantic import (
     WrapValidator,
 )
 from pydantic import model_validator as _model_validator
+from pydantic.config import JsonDict
 from pydantic_core import PydanticCustomError
 
 from protocol.crypto.errors import CryptoError, ModulusRangeError
@@ -209,7 +210,7 @@ def _as_custom(exc: ProtocolError) -> PydanticCustomError:
     return _custom(_ERROR_KIND.get(exc.code, "malformed"), exc.message.replace("{", "("))
 
 
-def _all_required(schema: dict[str, object]) -> None:
+def _all_required(schema: JsonDict) -> None:
     """JSON Schema: every property is required on the wire (nil-able ones travel as nil)."""
     props = schema.get("properties")
     if isinstance(props, dict):

@@ -269,11 +269,16 @@ def _readonly(a: npt.NDArray) -> npt.NDArray:
     return a
 
 
-def _regular_polygon(n: int, side: float) -> npt.NDArray[np.float64]:
+def _points(arr: npt.NDArray[np.float64]) -> tuple[tuple[float, float], ...]:
+    """An (n, 2) array as the graph's target-position tuples (the same floats)."""
+    return tuple((float(x), float(y)) for x, y in arr)
+
+
+def _regular_polygon(n: int, side: float) -> tuple[tuple[float, float], ...]:
     """Vertices of a regular n-gon with the given side, counter-clockwise, centred at 0."""
     radius = side / (2.0 * math.sin(math.pi / n))
     angles = np.pi / 2 + 2.0 * np.pi * np.arange(n) / n
-    return np.column_stack((radius * np.cos(angles), radius * np.sin(angles)))
+    return _points(np.column_stack((radius * np.cos(angles), radius * np.sin(angles))))
 
 
 def _triangle() -> FormationGraph:
@@ -332,7 +337,7 @@ def _random_rigid(n: int, seed: int) -> FormationGraph:
             break
         else:  # pragma: no cover - the sampling box always has room for 2 more neighbours
             raise GraphError(f"could not place agent {new + 1} of rigid:{n} (seed {seed})")
-    return FormationGraph(n, tuple(edges), np.array(pts), name=f"rigid:{n}")
+    return FormationGraph(n, tuple(edges), _points(np.array(pts)), name=f"rigid:{n}")
 
 
 def get_graph(name: str, seed: int = 0) -> FormationGraph:

@@ -175,7 +175,9 @@ def check_gains(
             f"estimator is unstable: Ts*kappa = {gains.ts * gains.kappa:g} >= 2 ({desc});"
             " its own pole 1 - Ts*kappa lies outside the unit circle"
         )
-    eig = np.linalg.eigvals(closed_loop_jacobian(graph, gains, estimator=estimator))
+    eig = np.asarray(
+        np.linalg.eigvals(closed_loop_jacobian(graph, gains, estimator=estimator)), np.complex128
+    )
     radius = float(np.max(np.abs(eig)))
     unit = int(np.sum(np.abs(np.abs(eig) - 1.0) <= 1e-7))
     if radius > 1.0 + STABILITY_TOL:

@@ -276,7 +276,7 @@ def _compile() -> dict[str, Callable[..., Any]]:
 
 
 def _kernel(name: str) -> Callable[..., Any]:
-    return _state["kernels"][name]  # type: ignore[no-any-return]
+    return _state["kernels"][name]
 
 
 def limb_gemv(
@@ -296,7 +296,7 @@ def limb_gemv(
 
 def digits_longdiv(v: npt.NDArray[np.int64], base: int, count: int, c_max: int) -> npt.NDArray:
     """Digits 0..count−2 of each row of limbs v (M, T) in base B and the quotient above them."""
-    return _kernel("digits_longdiv")(np.ascontiguousarray(v), base, count, c_max)  # type: ignore[no-any-return]
+    return _kernel("digits_longdiv")(np.ascontiguousarray(v), base, count, c_max)
 
 
 def reduce_rows(

@@ -22,7 +22,7 @@ from typing import Protocol
 import numpy as np
 
 from protocol.crypto.lwe import I64, Ciphertext, Context, Enc2Ciphertext
-from protocol.crypto.params import ParamSet
+from protocol.crypto.params import ParamSet, get_preset
 from protocol.crypto.ring import Elems, Ring
 from protocol.crypto.rng import CryptoRng
 
@@ -194,5 +194,5 @@ def secret_context_for(param_set: str) -> SecretContext:
     """The agent-side context of a preset name, one per name (as ``wire.context_for``)."""
     ctx = _secret_contexts.get(param_set)
     if ctx is None:
-        ctx = _secret_contexts.setdefault(param_set, SecretContext.for_preset(param_set))
+        ctx = _secret_contexts.setdefault(param_set, SecretContext(get_preset(param_set)))
     return ctx
