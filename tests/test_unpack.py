@@ -69,7 +69,22 @@ def agree(data: bytes) -> None:
         with pytest.raises(UnpackError):
             unpack(data, LIMITS)
         return
-    assert unpack(data, LIMITS) == want
+    assert _same(unpack(data, LIMITS), want)
+
+
+def _same(a: object, b: object) -> bool:
+    """Equal values, NaN equal to NaN (a flipped float64 byte can make one: msgpack keeps it)."""
+    if isinstance(a, float) and isinstance(b, float) and a != a and b != b:
+        return True
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+    return a == b
+
+
+def test_nan_from_a_flipped_byte_is_kept() -> None:
+    agree(b"\xcb\x7f\xf0\x01\x00\x00\x00\x00\x00")  # the draw that found it: inf -> NaN
 
 
 def _has_non_text_key(obj: object) -> bool:
