@@ -106,9 +106,11 @@ def enc(
     rng = rng or CryptoRng()
     ctx = RnsContext.of(ps)
     values = _message(ps, m)
+    seed: bytes | None
     if seeded:
-        seed: bytes | None = rng.bytes(SEED_BYTES)
-        a_hat = expand_a(ps, seed, 0)
+        fresh = rng.bytes(SEED_BYTES)
+        a_hat = expand_a(ps, fresh, 0)
+        seed = fresh
     else:
         seed = None
         a_hat = uniform_ntt(ps, rng, 1)[0]

@@ -24,9 +24,10 @@ True
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import numpy.typing as npt
@@ -41,9 +42,8 @@ U64 = npt.NDArray[np.uint64]
 _jit = njit(cache=True, nogil=True, boundscheck=False)
 
 
-@intrinsic
-def mulhi(typingctx: Any, a: Any, b: Any) -> Any:  # pragma: no cover - compiled
-    """High 64 bits of the 128-bit product of two uint64 (numba intrinsic)."""
+def _mulhi(typingctx: Any, a: Any, b: Any) -> Any:  # pragma: no cover - compiled
+    """Typing and codegen of :data:`mulhi`."""
     if a != types.uint64 or b != types.uint64:
         return None
     sig = types.uint64(types.uint64, types.uint64)
@@ -54,6 +54,13 @@ def mulhi(typingctx: Any, a: Any, b: Any) -> Any:  # pragma: no cover - compiled
         return builder.trunc(builder.lshr(prod, ir.Constant(wide, 64)), ir.IntType(64))
 
     return sig, codegen
+
+
+#: High 64 bits of the 128-bit product of two uint64 (numba intrinsic; callable only from
+#: compiled code). numba's own stub (numba/core/extending.pyi) types ``_Intrinsic.__call__``
+#: with the typing function's signature, ``typingctx`` included, and returns ``Never``; the
+#: compiled function takes (a, b) — hence the cast, which is the identity at run time.
+mulhi = cast("Callable[[np.uint64, np.uint64], np.uint64]", intrinsic(_mulhi))
 
 
 def bit_reverse(i: int, bits: int) -> int:

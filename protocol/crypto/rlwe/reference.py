@@ -29,6 +29,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 Poly = list[int]
 Ct = tuple[Poly, Poly]
@@ -95,6 +96,21 @@ def poly_eval(a: Sequence[int], x: int, q: int) -> int:
     return acc
 
 
+class RingShape(Protocol):
+    """What :meth:`RingReference.of` reads (a RingParamSet has it)."""
+
+    @property
+    def n(self) -> int: ...
+    @property
+    def Q(self) -> int: ...
+    @property
+    def t(self) -> int: ...
+    @property
+    def base_bits(self) -> int: ...
+    @property
+    def digits(self) -> int: ...
+
+
 @dataclass(frozen=True)
 class RingReference:
     """The family's equations at one (n, Q, t, B = 2^base_bits, d), on Python ints."""
@@ -108,14 +124,14 @@ class RingReference:
     fast_mul: bool = False
 
     @classmethod
-    def of(cls, params: object, fast_mul: bool = False) -> RingReference:
+    def of(cls, params: RingShape, fast_mul: bool = False) -> RingReference:
         """From any object with n, Q, t, base_bits and digits attributes."""
         return cls(
-            int(params.n),  # type: ignore[attr-defined]
-            int(params.Q),  # type: ignore[attr-defined]
-            int(params.t),  # type: ignore[attr-defined]
-            int(params.base_bits),  # type: ignore[attr-defined]
-            int(params.digits),  # type: ignore[attr-defined]
+            int(params.n),
+            int(params.Q),
+            int(params.t),
+            int(params.base_bits),
+            int(params.digits),
             fast_mul,
         )
 

@@ -89,9 +89,9 @@ def decompose_kernel(
                 dv = np.int64(val & mask) + carry_d
                 if i < d - 1 and dv >= half:
                     dv -= base
-                    carry_d = 1
+                    carry_d = np.int64(1)
                 else:
-                    carry_d = 0
+                    carry_d = np.int64(0)
                 row = p * d + i
                 for j in range(k):
                     if dv >= 0:
@@ -148,9 +148,9 @@ def decompose2_kernel(
                 dv = np.int64(val & mask) + carry_d
                 if i < d - 1 and dv >= half:
                     dv -= base
-                    carry_d = 1
+                    carry_d = np.int64(1)
                 else:
-                    carry_d = 0
+                    carry_d = np.int64(0)
                 row = p * d + i
                 if dv >= 0:
                     out[row, 0, s] = np.uint64(dv)

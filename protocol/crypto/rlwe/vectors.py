@@ -22,6 +22,7 @@ from typing import Any, Final
 
 import numpy as np
 
+from protocol.crypto.errors import CiphertextShapeError
 from protocol.crypto.rlwe.params import RingParamSet
 from protocol.crypto.rlwe.reference import RingReference
 from protocol.crypto.rng import CryptoRng
@@ -152,14 +153,16 @@ def export_vectors(
         )
     rgsw_cases, gs, ms = [], [], []
     for k in range(n_rgsw):
-        m = int(rng.uniform_symmetric(small, 1)[0])
-        g = keys.enc2(sk, m, rng)
+        mg = int(rng.uniform_symmetric(small, 1)[0])
+        g = keys.enc2(sk, mg, rng)
+        if g.seed is None:  # enc2 always seeds rows 0 … d−1 (rgsw_zero)
+            raise CiphertextShapeError(f"rgsw-{k}: enc2 returned an RGSW without a seed")
         coeff = ctx.intt(g.data)
         rows = [{"b": _s(ctx.to_ints(coeff[r, 0])), "a": _s(ctx.to_ints(coeff[r, 1]))}
                 for r in range(ps.rows)]  # fmt: skip
         gs.append(g)
-        ms.append(m)
-        rgsw_cases.append({"id": f"rgsw-{k}", "m": str(m), "seed": g.seed.hex(), "rows": rows})
+        ms.append(mg)
+        rgsw_cases.append({"id": f"rgsw-{k}", "m": str(mg), "seed": g.seed.hex(), "rows": rows})
     ext_cases = []
     for k in range(extprod if n_rgsw else 0):
         i, j = k % n_rgsw, k % n_small
@@ -267,12 +270,7 @@ def verify_vectors(doc: dict[str, Any]) -> VerifyReport:
     rep.add("params: B^d >= Q", (1 << (bb * d)) >= big_q)
     p = {"n": n, "primes": primes}
 
-    class _P:  # the reference reads n, Q, t, base_bits, digits
-        pass
-
-    ps = _P()
-    ps.n, ps.Q, ps.t, ps.base_bits, ps.digits = n, big_q, t, bb, d  # type: ignore[attr-defined]
-    ref = RingReference.of(ps, fast_mul=n > SCHOOLBOOK_MAX_N)
+    ref = RingReference(n, big_q, t, bb, d, fast_mul=n > SCHOOLBOOK_MAX_N)
     s = _poly(_get(doc, "secret_key", "secret_key"), n, "secret_key")
     rep.add("secret key is ternary", all(v in (-1, 0, 1) for v in s))
     cases = _get(doc, "cases", "cases")
@@ -313,15 +311,15 @@ def verify_vectors(doc: dict[str, Any]) -> VerifyReport:
     for k, case in enumerate(_get(cases, "rgsw", "cases")):
         where = f"cases.rgsw[{k}]"
         cid = str(_get(case, "id", where))
-        m = _int(_get(case, "m", where), f"{where}.m")
+        mg = _int(_get(case, "m", where), f"{where}.m")
         raw_rows = _get(case, "rows", where)
         if not isinstance(raw_rows, list) or len(raw_rows) != 2 * d:
             raise VectorFormatError(f"{where}.rows: expected {2 * d} rows")
         rows = [_ct(r, n, big_q, f"{where}.rows[{i}]") for i, r in enumerate(raw_rows)]
-        rgsws[cid] = (m, rows)
+        rgsws[cid] = (mg, rows)
         zero, worst = True, 0
         for r, (b, a) in enumerate(rows):
-            g = m * (1 << (bb * (r % d))) % big_q
+            g = mg * (1 << (bb * (r % d))) % big_q
             b, a = list(b), list(a)
             if r < d:
                 b[0] = (b[0] - g) % big_q
