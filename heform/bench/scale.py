@@ -24,16 +24,18 @@ no missed deadline for 30 agents at 10 Hz.
 from __future__ import annotations
 
 import argparse
-import contextlib
-import heapq
 import json
-import math
-import random
+import subprocess
 import sys
-import threading
-import time
-from dataclasses import dataclass, field
-from typing import Any, Final
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, Final
+
+from heform.bench._host import host_info, speed_gauge_ms
+from heform.supervisor import ChildSpec, Supervisor, SupervisorError, free_port, port_accepting
+from runtime.stats import fmt
+
+if TYPE_CHECKING:
+    import zenoh
 
 NAME: Final[str] = "scale"
 HELP: Final[str] = "Step round-trip latency over Zenoh for 3/10/30 agents (N=10) and 3 (N=120)."
@@ -54,16 +56,9 @@ TARGET_P99_MS: Final[dict[tuple[int, str], float]] = {(3, "paper"): 10.0, (3, "p
 TARGET_NO_MISS: Final[frozenset[tuple[int, str]]] = frozenset({(30, "paper")})
 DEFAULT_DURATION_S: Final[float] = 10.0
 DEFAULT_RATE_HZ: Final[float] = 10.0
-# Requests before this are not timed (zenoh routes, caches and allocators warm up).
-WARMUP_S: Final[float] = 1.0
-# ... and until every agent has had this many results (the first N = 120 round trips of a
-# fresh edge can outlast the second: timing then began with requests of the warm-up in flight)
-WARMUP_RESULTS: Final[int] = 2
-# the warm-up gives up waiting for them after this long and times what there is
-WARMUP_MAX_S: Final[float] = 10.0
-# After the last tick, results still in flight get this long to arrive.
-TAIL_S: Final[float] = 2.0
-READY_S: Final[float] = 60.0
+#: the bench's fleet, and how it starts the router and edge (this interpreter's heform)
+FLEET: Final[str] = "bench"
+PY: Final[tuple[str, ...]] = (sys.executable, "-m", "heform")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -134,417 +129,31 @@ def check_arguments(args: argparse.Namespace, cases: list[tuple[int, str, str | 
             raise ValueError(f"unknown preset {preset!r}: {exc}") from None
 
 
-# -- simulated agents ----------------------------------------------------------------------------
-
-
-def triangle_law(agent_id: int) -> Any:
-    """Agent ``agent_id``'s law in copy ``agent_id // 3`` of the paper's triangle."""
-    from protocol.control.law import AgentEdge, AgentLaw
-    from protocol.control.scenario import paper_scenario
-
-    base = paper_scenario().agent_law(agent_id % 3)
-    off = 3 * (agent_id // 3)
-    edges = tuple(
-        AgentEdge(e.edge, e.tail + off, e.head + off, agent_id, e.desired_distance)
-        for e in base.edges
-    )
-    return AgentLaw(agent_id, edges, base.gains)
-
-
-def triangle_measurement(agent_id: int) -> Any:
-    """The paper's initial measurement of agent ``agent_id % 3``, neighbour ids shifted."""
-    from protocol.control.law import AgentMeasurement
-    from protocol.control.scenario import paper_scenario
-    from sim.runner import make_world
-
-    m = make_world(paper_scenario()).measure()[agent_id % 3]
-    off = 3 * (agent_id // 3)
-    return AgentMeasurement.from_mapping(agent_id, {j + off: r for j, r in m.relative.items()})
-
-
-@dataclass
-class SimAgent:
-    """One simulated agent: session, key, one prepared step, send/receive bookkeeping."""
-
-    agent_id: int
-    session: Any
-    fleet: str
-    preset: str
-    agent: Any = None
-    wire_inputs: Any = None
-    private: Any = None
-    key_set_id: str = ""
-    seq: int = 0
-    sent: dict[int, float] = field(default_factory=dict)
-    timed: set[int] = field(default_factory=set)  # seqs sent inside the timed window
-    late: set[int] = field(default_factory=set)  # seqs already counted as missed
-    outstanding: int | None = None
-    latencies_ms: list[float] = field(default_factory=list)
-    eval_ms: list[float] = field(default_factory=list)
-    missed: int = 0
-    ticks: int = 0
-    requests: int = 0
-    results: int = 0
-    answered: int = 0  # every result, timed or not
-    errors: int = 0
-    decrypt_checked: bool = False
-    decrypt_errors: int = 0
-    timing: bool = False
-    deadline_s: float = 0.1
-    lock: threading.Lock = field(default_factory=threading.Lock)
-    _template: tuple[bytearray, int] | None = None
-    _shm: Any = None
-
-    def setup(self, seed: int) -> None:
-        """Key, evaluation keys, one encrypted step, registration with the edge."""
-        import zenoh
-
-        from agent_client.encrypted import EncryptedAgent
-        from protocol import keys as K
-        from protocol.codec import encode
-        from protocol.convert import eval_keys_to_wire, inputs_to_wire
-        from protocol.crypto.params import get_preset
-        from protocol.crypto.rng import CryptoRng
-        from protocol.messages import EdgeSpec, Register, key_set_id
-
-        law = triangle_law(self.agent_id)
-        params = get_preset(self.preset)
-        self.agent = EncryptedAgent(
-            law, params, rng=CryptoRng.from_seed(f"bench/{seed}/{self.agent_id}")
-        )
-        inputs, self.private = self.agent.prepare(triangle_measurement(self.agent_id))
-        self.wire_inputs = inputs_to_wire(inputs)
-        keys = eval_keys_to_wire(self.agent.eval_keys)
-        self.key_set_id = key_set_id(keys)
-        reg = encode(
-            Register(
-                agent_id=self.agent_id,
-                param_set=params.name,
-                key_set_id=self.key_set_id,
-                eval_keys=keys,
-                edges=tuple(EdgeSpec(edge=e.label, estimating=e.estimating) for e in law.edges),
-            )
-        )
-        from agent_client.edge_client import EdgeClient
-
-        client = EdgeClient(self.session, self.fleet, self.agent_id)
-        try:
-            client.register(reg, self.key_set_id, timeout_s=READY_S)
-        finally:
-            client.close()
-        # The timed path has its own non-blocking subscribers (EdgeClient waits per request).
-        self._subs = [
-            self.session.declare_subscriber(
-                K.result_key(self.fleet, self.agent_id), self._on_result
-            ),
-            self.session.declare_subscriber(K.error_key(self.fleet, self.agent_id), self._on_error),
-        ]
-        self._pub = self.session.declare_publisher(
-            K.step_key(self.fleet, self.agent_id),
-            congestion_control=zenoh.CongestionControl.BLOCK,
-            reliability=zenoh.Reliability.RELIABLE,
-            express=True,
-        )
-        self.seq = time.time_ns() // 1000
-
-    def payload(self) -> tuple[int, bytearray]:
-        """The prepared step with the next seq, encoded (the template itself, patched).
-
-        ``put`` copies its payload before it returns, and only this agent's tick patches the
-        template, so handing out the buffer saves a copy of up to 26 MB per request.
-        """
-        self.seq += 1
-        if self._template is None:
-            self._template = self._make_template()
-        buf, offset = self._template
-        buf[offset : offset + 8] = self.seq.to_bytes(8, "big")
-        return self.seq, buf
-
-    def _put(self, data: bytearray) -> None:
-        """Put a request the way ``heform agent`` does: large ones through shared memory.
-
-        The pool is made at the first put, inside the untimed warm-up.
-        """
-        if self._shm is None:
-            from agent_client.shm import ShmPutter
-
-            self._shm = ShmPutter(len(data))
-        self._shm.put(self._pub, data)
-
-    def _make_template(self) -> tuple[bytearray, int]:
-        """The canonical encoding once, and where its seq sits.
-
-        The load generator should load the edge, not itself: a seq >= 2^32 is always a msgpack
-        uint64 (0xcf + 8 bytes) at a fixed offset, so each request is a copy with 8 bytes
-        patched instead of a fresh encode of ~175 KB. Checked by decoding it once.
-        """
-        from protocol.codec import decode, encode
-        from protocol.messages import StepRequest
-
-        def request(seq: int) -> StepRequest:
-            return StepRequest(
-                agent_id=self.agent_id, key_set_id=self.key_set_id, seq=seq,
-                edges=self.wire_inputs,
-            )  # fmt: skip
-
-        data = encode(request(self.seq))
-        marker = b"\xa3seq\xcf" + self.seq.to_bytes(8, "big")
-        offset = data.index(marker) + len(marker) - 8
-        buf = bytearray(data)
-        probe = self.seq + 12345
-        buf[offset : offset + 8] = probe.to_bytes(8, "big")
-        if decode(bytes(buf), StepRequest, check_entries=False) != request(probe):
-            raise RuntimeError("seq patching does not reproduce the canonical encoding")
-        return buf, offset
-
-    def tick(self) -> None:
-        """One period: send the next request unless the previous is still unanswered."""
-        with self.lock:
-            busy = self.outstanding is not None
-            if self.timing:
-                self.ticks += 1
-                if busy:
-                    # This period gets no fresh command; the late result is not counted again.
-                    self.missed += 1
-                    self.late.add(self.outstanding)  # type: ignore[arg-type]
-        if busy:
-            return
-        seq, data = self.payload()
-        with self.lock:
-            self.outstanding = seq
-            self.sent[seq] = time.perf_counter()
-            if self.timing:
-                self.requests += 1
-                self.timed.add(seq)
-        self._put(data)
-
-    def _on_result(self, sample: Any) -> None:
-        now = time.perf_counter()
-        from protocol.codec import decode
-        from protocol.messages import StepResult
-
-        try:
-            res = decode(sample.payload.to_bytes(), StepResult)
-        except Exception:
-            with self.lock:
-                self.errors += 1
-            return
-        with self.lock:
-            sent = self.sent.pop(res.seq, None)
-            if sent is None:
-                return
-            self.answered += 1
-            if self.outstanding == res.seq:
-                self.outstanding = None
-            rtt_ms = 1000.0 * (now - sent)
-            if res.seq in self.timed:
-                self.timed.discard(res.seq)
-                self.results += 1
-                self.latencies_ms.append(rtt_ms)
-                self.eval_ms.append(res.eval_ms)
-                if rtt_ms > 1000.0 * self.deadline_s and res.seq not in self.late:
-                    self.missed += 1
-            check = not self.decrypt_checked
-            self.decrypt_checked = True
-        if check:
-            from agent_client.encrypted import ResultRejected
-            from protocol.convert import outputs_from_wire
-
-            before = self.agent.decrypt_errors
-            with contextlib.suppress(ResultRejected):  # counted as decrypt errors below
-                self.agent.finish(
-                    outputs_from_wire(res.edges, self.agent.params.name), self.private
-                )
-            self.decrypt_errors = self.agent.decrypt_errors - before
-
-    def _on_error(self, _sample: Any) -> None:
-        with self.lock:
-            self.errors += 1
-
-    def close(self) -> None:
-        """Undeclare the entities (the session is closed by the caller)."""
-        import contextlib
-
-        for entity in (getattr(self, "_pub", None), *getattr(self, "_subs", ())):
-            if entity is not None:
-                with contextlib.suppress(Exception):
-                    entity.undeclare()
-        if self.agent is not None:
-            self.agent.close()
-
-
-def _percentile(values: list[float], q: float) -> float | None:
-    from runtime.stats import percentile
-
-    return percentile(values, q)
-
-
-def run_case(
-    endpoint: str, fleet: str, n_agents: int, preset: str, args: argparse.Namespace
-) -> dict[str, Any]:
-    """Open K sessions, register K agents, drive them at the rate, collect the figures."""
-    from runtime.zenoh_config import ZenohOptions, open_session
-
-    period = 1.0 / args.rate
-    agents: list[SimAgent] = []
-    sessions = []
-    t_setup = time.perf_counter()
-    try:
-        for i in range(n_agents):
-            # Stock zenoh pool, as heform agent: the requests go through SimAgent's own (_put).
-            s = open_session(ZenohOptions(connect=(endpoint,)), "client")
-            sessions.append(s)
-            a = SimAgent(i, s, fleet, preset, deadline_s=period)
-            a.setup(args.seed)
-            agents.append(a)
-        setup_s = time.perf_counter() - t_setup
-        rnd = random.Random(args.seed)
-        start = time.perf_counter() + 0.2
-        heap = [(start + rnd.uniform(0, period), i) for i in range(n_agents)]
-        heapq.heapify(heap)
-        timed_from = start + WARMUP_S
-        end = timed_from + args.duration
-        timing = False
-        skipped = 0
-        while heap:
-            when, i = heapq.heappop(heap)
-            if when >= end:
-                continue
-            delay = when - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)  # the load generator's clock: a tick is due at ``when``
-            if not timing and when >= timed_from and when < start + WARMUP_MAX_S:
-                with_results = all(a.answered >= WARMUP_RESULTS for a in agents)
-                if not with_results:  # warm-up still in flight: time from a period later
-                    timed_from = when + period
-                    end = timed_from + args.duration
-            if not timing and when >= timed_from:
-                timing = True
-                for a in agents:
-                    with a.lock:
-                        a.timing = True
-            agents[i].tick()
-            # A robot whose clock stalled does not fire the periods it slept through in a
-            # burst: skip them (counted; the load generator's own stall, not the edge's).
-            nxt = when + period
-            behind = time.perf_counter() - nxt
-            if behind > 0:
-                k = math.ceil(behind / period)
-                nxt += k * period
-                skipped += k if timing else 0
-            heapq.heappush(heap, (nxt, i))
-        # Let in-flight results arrive (bounded): each agent's last request.
-        tail_end = time.perf_counter() + TAIL_S
-        while time.perf_counter() < tail_end and any(a.outstanding is not None for a in agents):
-            time.sleep(0.01)
-        for a in agents:
-            with a.lock:
-                a.timing = False
-                if a.outstanding is not None:
-                    a.missed += 1  # never answered
-    finally:
-        for a in agents:
-            a.close()
-        for s in sessions:
-            s.close()
-    lat = [x for a in agents for x in a.latencies_ms]
-    ev = [x for a in agents for x in a.eval_ms]
-    from protocol.crypto.params import get_preset
-
-    out: dict[str, Any] = {
-        "agents": n_agents,
-        "preset": preset,
-        "N": get_preset(preset).n,
-        "rate_hz": args.rate,
-        "duration_s": args.duration,
-        "setup_s": round(setup_s, 2),
-        "ticks": sum(a.ticks for a in agents),
-        "requests": sum(a.requests for a in agents),
-        "results": sum(a.results for a in agents),
-        "missed_deadlines": sum(a.missed for a in agents),
-        "generator_skipped_ticks": skipped,
-        "warmup_s": round(timed_from - start, 2),
-        "latency_ms_p50": _percentile(lat, 50),
-        "latency_ms_p99": _percentile(lat, 99),
-        "latency_ms_max": max(lat) if lat else None,
-        "edge_eval_ms_p50": _percentile(ev, 50),
-        "edge_eval_ms_p99": _percentile(ev, 99),
-        "decrypt_errors": sum(a.decrypt_errors for a in agents),
-        "errors": sum(a.errors for a in agents),
-        # how the requests left: through the agents' shared memory, or copied by zenoh
-        "shm_puts": sum(a._shm.shm_puts for a in agents if a._shm is not None),
-        "copied_puts": sum(
-            a._shm.copied_puts if a._shm is not None else a.requests for a in agents
-        ),
-    }
+def judge(n_agents: int, preset: str, res: dict[str, Any]) -> dict[str, Any]:
+    """The case's target and whether it was met (nothing for a case without a target)."""
     key = (n_agents, preset)
     if key in TARGET_P99_MS:
         target = TARGET_P99_MS[key]
-        p99 = out["latency_ms_p99"]
-        out["target"] = f"p99 <= {target:g} ms"
-        out["met"] = p99 is not None and p99 <= target
-    elif key in TARGET_NO_MISS:
-        out["target"] = "no missed deadline"
-        out["met"] = out["missed_deadlines"] == 0 and out["results"] > 0
-    return out
+        p99 = res["latency_ms_p99"]
+        return {"target": f"p99 <= {target:g} ms", "met": p99 is not None and p99 <= target}
+    if key in TARGET_NO_MISS:
+        met = res["missed_deadlines"] == 0 and res["results"] > 0
+        return {"target": "no missed deadline", "met": met}
+    return {}
 
 
 def run(args: argparse.Namespace) -> int:
     """Start router and edge, run every case, print the figures."""
-    from heform.supervisor import ChildSpec, Supervisor, SupervisorError, free_port, port_accepting
-
     try:
         cases = [parse_case(c) for c in args.case] if args.case else list(DEFAULT_CASES)
         check_arguments(args, cases)
     except ValueError as exc:
         print(f"heform bench scale: error: {exc}", file=sys.stderr)
         return 2
-    from heform.bench._host import host_info, speed_gauge_ms
-
     host = host_info()  # before the cases: the gauge should see an idle host
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    fleet = "bench"
-    py = [sys.executable, "-m", "heform"]
-    results: list[dict[str, Any]] = []
     sup = Supervisor(progress=sys.stderr)
     try:
-        sup.start(
-            ChildSpec(
-                "router",
-                [*py, "router", "--listen", endpoint, "--log-level", "WARNING"],
-                ready=lambda: port_accepting("127.0.0.1", port),
-            )
-        )
-        for n_agents, preset, case_pool in cases:
-            pool = case_pool or args.pool or "thread"
-            # A fresh edge per case: its metrics and caches start empty.
-            edge_argv = [
-                *py, "edge", "--connect", endpoint, "--fleet", fleet,
-                "--workers", str(args.workers), "--pool", pool,
-                "--cache-size", str(max(64, 2 * n_agents)), "--log-level", "WARNING",
-            ]  # fmt: skip
-            edge = sup.start(
-                ChildSpec(
-                    f"edge-{n_agents}x{preset}",
-                    edge_argv,
-                    ready=_edge_alive_probe(endpoint, fleet),
-                )
-            )
-            sup.say(f"case {n_agents} agents x {preset} (edge: {pool} pool): setting up")
-            res = run_case(endpoint, fleet, n_agents, preset, args)
-            res["edge_pool"] = pool
-            res["edge_workers"] = args.workers
-            sup.say(
-                f"case {n_agents} x {preset}: p50 {_fmt(res['latency_ms_p50'])} ms,"
-                f" p99 {_fmt(res['latency_ms_p99'])} ms, missed {res['missed_deadlines']}"
-                f" of {res['ticks']} deadlines"
-            )
-            sup.stop_child(edge)
-            sup.children.remove(edge)
-            # This host's speed swings by 2× within an hour: each case says how fast it was.
-            res["speed_gauge_ms"] = speed_gauge_ms()
-            results.append(res)
+        results = _run_cases(sup, cases, args)
     except SupervisorError as exc:
         print(f"heform bench scale: error: {exc}", file=sys.stderr)
         sup.stop_all()
@@ -556,7 +165,73 @@ def run(args: argparse.Namespace) -> int:
         live = run_live(args.live)
         sup.say(f"live: missed {live.get('missed_deadlines')}, p99 {live.get('latency_ms_p99')}")
         results.append(live)
-    report = {
+    report = _report(host, args, results)
+    if args.json:
+        print(json.dumps(report, sort_keys=True))
+    else:
+        _print_table(results, host)
+    return 0
+
+
+def _run_cases(
+    sup: Supervisor, cases: list[tuple[int, str, str | None]], args: argparse.Namespace
+) -> list[dict[str, Any]]:
+    """A router on a free loopback port, then every case against a fresh edge."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    sup.start(
+        ChildSpec(
+            "router",
+            [*PY, "router", "--listen", endpoint, "--log-level", "WARNING"],
+            ready=lambda: port_accepting("127.0.0.1", port),
+        )
+    )
+    return [_one_case(sup, endpoint, case, args) for case in cases]
+
+
+def _one_case(
+    sup: Supervisor, endpoint: str, case: tuple[int, str, str | None], args: argparse.Namespace
+) -> dict[str, Any]:
+    """Start an edge for the case, drive it, stop the edge; the case's figures."""
+    from heform.bench._scale_case import run_case  # zenoh and the agent's cryptography
+
+    n_agents, preset, case_pool = case
+    pool = case_pool or args.pool or "thread"
+    # A fresh edge per case: its metrics and caches start empty.
+    edge_argv = [
+        *PY, "edge", "--connect", endpoint, "--fleet", FLEET,
+        "--workers", str(args.workers), "--pool", pool,
+        "--cache-size", str(max(64, 2 * n_agents)), "--log-level", "WARNING",
+    ]  # fmt: skip
+    edge = sup.start(
+        ChildSpec(
+            f"edge-{n_agents}x{preset}",
+            edge_argv,
+            ready=_edge_alive_probe(endpoint, FLEET),
+        )
+    )
+    sup.say(f"case {n_agents} agents x {preset} (edge: {pool} pool): setting up")
+    res = run_case(endpoint, FLEET, n_agents, preset, args)
+    res.update(judge(n_agents, preset, res))
+    res["edge_pool"] = pool
+    res["edge_workers"] = args.workers
+    sup.say(
+        f"case {n_agents} x {preset}: p50 {fmt(res['latency_ms_p50'])} ms,"
+        f" p99 {fmt(res['latency_ms_p99'])} ms, missed {res['missed_deadlines']}"
+        f" of {res['ticks']} deadlines"
+    )
+    sup.stop_child(edge)
+    sup.children.remove(edge)
+    # This host's speed swings by 2× within an hour: each case says how fast it was.
+    res["speed_gauge_ms"] = speed_gauge_ms()
+    return res
+
+
+def _report(
+    host: dict[str, Any], args: argparse.Namespace, results: list[dict[str, Any]]
+) -> dict[str, Any]:
+    """The --json object: host, edge settings, how the load is made, every case."""
+    return {
         "kind": "scale",
         "host": host,
         "edge": {"workers": args.workers},
@@ -565,35 +240,31 @@ def run(args: argparse.Namespace) -> int:
         " random phase; router and edge are separate processes on loopback",
         "cases": results,
     }
-    if args.json:
-        print(json.dumps(report, sort_keys=True))
-    else:
+
+
+def _print_table(results: list[dict[str, Any]], host: dict[str, Any]) -> None:
+    """One line per case, then the host."""
+    print(
+        f"{'agents':>6} {'preset':>11} {'pool':>8} {'p50 ms':>8} {'p99 ms':>8}"
+        f" {'eval p50':>9} {'missed':>7} {'gauge':>6} {'target':>22} met"
+    )
+    for r in results:
         print(
-            f"{'agents':>6} {'preset':>11} {'pool':>8} {'p50 ms':>8} {'p99 ms':>8}"
-            f" {'eval p50':>9} {'missed':>7} {'gauge':>6} {'target':>22} met"
+            f"{r['agents']:>6} {r['preset']:>11} {r.get('edge_pool', '-'):>8}"
+            f" {fmt(r.get('latency_ms_p50')):>8}"
+            f" {fmt(r.get('latency_ms_p99')):>8} {fmt(r.get('edge_eval_ms_p50')):>9}"
+            f" {r.get('missed_deadlines', '-'):>7} {fmt(r.get('speed_gauge_ms')):>6}"
+            f" {r.get('target', '-'):>22}"
+            f" {r.get('met', '-')}{' (live)' if r.get('case') == 'live' else ''}"
         )
-        for r in results:
-            print(
-                f"{r['agents']:>6} {r['preset']:>11} {r.get('edge_pool', '-'):>8}"
-                f" {_fmt(r.get('latency_ms_p50')):>8}"
-                f" {_fmt(r.get('latency_ms_p99')):>8} {_fmt(r.get('edge_eval_ms_p50')):>9}"
-                f" {r.get('missed_deadlines', '-'):>7} {_fmt(r.get('speed_gauge_ms')):>6}"
-                f" {r.get('target', '-'):>22}"
-                f" {r.get('met', '-')}{' (live)' if r.get('case') == 'live' else ''}"
-            )
-        print(
-            f"host: {host['cpus']} cpus, load {host['loadavg']}, kernels"
-            f" {'on' if host['kernels'] else 'off'}, speed gauge {host['speed_gauge_ms']} ms"
-        )
-    return 0
+    print(
+        f"host: {host['cpus']} cpus, load {host['loadavg']}, kernels"
+        f" {'on' if host['kernels'] else 'off'}, speed gauge {host['speed_gauge_ms']} ms"
+    )
 
 
 def run_live(duration_s: float) -> dict[str, Any]:
     """The whole system in real time (router, edge, world, 3 agents) via ``heform up``."""
-    import subprocess
-
-    from heform.supervisor import free_port
-
     port = free_port()
     argv = [
         sys.executable, "-m", "heform", "up", "--listen", f"tcp/127.0.0.1:{port}",
@@ -631,12 +302,12 @@ def run_live(duration_s: float) -> dict[str, Any]:
     return out
 
 
-def _edge_alive_probe(endpoint: str, fleet: str) -> Any:
+def _edge_alive_probe(endpoint: str, fleet: str) -> Callable[[], bool]:
     """A readiness condition: the edge's liveliness token is visible through the router."""
     from protocol import keys as K
-    from runtime.zenoh_config import ZenohOptions, open_session
+    from runtime.zenoh_config import ZenohOptions, open_session  # zenoh: only when run
 
-    state: dict[str, Any] = {}
+    state: dict[str, zenoh.Session] = {}
 
     def ready() -> bool:
         if "session" not in state:
@@ -648,10 +319,6 @@ def _edge_alive_probe(endpoint: str, fleet: str) -> Any:
         return found
 
     return ready
-
-
-def _fmt(x: float | None) -> str:
-    return "-" if x is None else f"{x:.2f}"
 
 
 def main(argv: list[str] | None = None) -> int:
