@@ -28,21 +28,22 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final, Literal
 
+from edge_server.admission import check_step_against
 from edge_server.cache import RegistrationCache
 from edge_server.limits import DEFAULT_RATE_BURST, DEFAULT_RATE_PER_S, AgentRateLimiter
 from edge_server.metrics import EdgeMetrics
 from edge_server.replicas import ReplicaSet, peek_seq
+from edge_server.replies import Replies
 from edge_server.signing import load_or_create_signing_key, peek_key_set_id
 from edge_server.workers import InlineWorker, ProcessWorker, Registration, Task
 from protocol import keys as K
 from protocol.auth import EdgeSigner, ReplyType, format_public_key
-from protocol.codec import decode, encode, error_reply
+from protocol.codec import decode, encode
 from protocol.convert import eval_keys_from_wire
 from protocol.crypto import kernels
 from protocol.keys import DEFAULT_FLEET
 from protocol.messages import (
     EdgeStatus,
-    ErrorMessage,
     Register,
     RegisterAck,
     StepRequest,
@@ -70,45 +71,6 @@ MAX_QUEUE: Final[int] = 4096
 DEFAULT_DRAIN_S: Final[float] = 5.0
 # Log a one-line load summary this often (seconds).
 SUMMARY_PERIOD_S: Final[float] = 10.0
-
-
-def check_step_against(req: StepRequest, edges: dict[str, bool], param_set: str) -> None:
-    """The step fits its registration: blocks of the registered parameter set, exactly the
-    registered edges, estimator inputs exactly on the estimating ones (docs/protocol.md §7).
-
-    These checks come before the seq check, so such a refusal never touches the seq state.
-    """
-
-    def refuse(code: ErrorCode, text: str) -> ProtocolError:
-        return ProtocolError(code, text, seq=req.seq, agent_id=req.agent_id)
-
-    # The decoder has checked that all blocks of the step name one set: the first one tells.
-    named = req.edges[0].z.param_set
-    if named != param_set:
-        raise refuse(
-            ErrorCode.WRONG_PARAM_SET,
-            f"step blocks are of parameter set {named!r}, the key set is of {param_set!r}",
-        )
-    labels = [e.edge for e in req.edges]
-    if sorted(labels) != sorted(edges):
-        raise refuse(
-            ErrorCode.MALFORMED,
-            f"step edges {sorted(labels)} differ from the registered {sorted(edges)}",
-        )
-    for e in req.edges:
-        if e.estimator is not None and not edges[e.edge]:
-            raise refuse(
-                ErrorCode.MALFORMED,
-                f"estimator inputs on edge {e.edge}, which was registered as not estimating",
-            )
-        if e.estimator is None and edges[e.edge]:
-            raise refuse(
-                ErrorCode.MALFORMED,
-                f"no estimator inputs on edge {e.edge}, which was registered as estimating",
-            )
-
-
-# -- the daemon --------------------------------------------------------------------------------
 
 
 @dataclass(frozen=True)
@@ -159,8 +121,7 @@ class EdgeDaemon:
         self._queue: queue.Queue[Task | None] = queue.Queue()
         self._accepting = threading.Event()
         self._stopped = threading.Event()
-        self._publishers: dict[str, Any] = {}
-        self._pub_lock = threading.Lock()
+        self.replies = Replies(session, config.fleet, self.signer)
         self._threads: list[threading.Thread] = []
         self._workers: list[InlineWorker | ProcessWorker] = []
         self._subscribers: list[Any] = []
@@ -273,11 +234,7 @@ class EdgeDaemon:
         if self._token is not None:
             with contextlib.suppress(Exception):
                 self._token.undeclare()
-        with self._pub_lock:
-            for pub in self._publishers.values():
-                with contextlib.suppress(Exception):
-                    pub.undeclare()
-            self._publishers.clear()
+        self.replies.close()
         summary = self.metrics.summary()
         if self.replicas is not None:
             summary["replicas"] = self.replicas.summary()
@@ -522,29 +479,6 @@ class EdgeDaemon:
         )
 
     # -- output ------------------------------------------------------------------------------
-    def _publisher(self, key: str) -> Any:
-        """A declared publisher per key: BLOCK congestion control, reliable, express.
-
-        express sends each reply at once rather than waiting to batch it with others: on
-        loopback it takes the N = 10 round trip from ~9 ms to ~5 ms.
-        """
-        import zenoh
-
-        with self._pub_lock:
-            pub = self._publishers.get(key)
-            if pub is None:
-                pub = self.session.declare_publisher(
-                    key,
-                    congestion_control=zenoh.CongestionControl.BLOCK,
-                    reliability=zenoh.Reliability.RELIABLE,
-                    express=True,
-                )
-                self._publishers[key] = pub
-            return pub
-
-    def _publish(self, key: str, data: bytes) -> None:
-        self._publisher(key).put(data)
-
     def _publish_reply(
         self,
         key: str,
@@ -554,9 +488,7 @@ class EdgeDaemon:
         key_set_id: str | None,
         seq: int | None,
     ) -> None:
-        """Publish a reply to an agent with its signature attached (protocol/auth.py)."""
-        att = self.signer.attachment(self.config.fleet, msg_type, agent_id, key_set_id, seq, data)
-        self._publisher(key).put(data, attachment=att)
+        self.replies.reply(key, data, msg_type, agent_id, key_set_id, seq)
 
     def _reply_error(
         self,
@@ -566,38 +498,9 @@ class EdgeDaemon:
         *,
         key_set_id: str | None = None,
     ) -> None:
-        """Send the typed, signed ErrorMessage for a refused request (never raises).
-
-        ``key_set_id`` is the request's, when it names one: the signature covers it.
-        """
-        msg: ErrorMessage = error_reply(exc, agent_id=agent_id)
-        self.metrics.error(msg.code.value)
-        log.log(
-            level,
-            "agent %d: %s%s: %s",
-            agent_id,
-            msg.code.value,
-            "" if msg.seq is None else f" (seq {msg.seq})",
-            msg.message,
-        )
-        try:
-            import zenoh
-
-            # No declared publisher: any sender can name any agent id, and each declared key
-            # costs the session ~6 KiB for good, even undeclared (tests/test_fuzz_edge.py).
-            data = encode(msg)
-            att = self.signer.attachment(
-                self.config.fleet, "error", agent_id, key_set_id, msg.seq, data
-            )
-            self.session.put(
-                K.error_key(self.config.fleet, agent_id),
-                data,
-                congestion_control=zenoh.CongestionControl.BLOCK,
-                express=True,
-                attachment=att,
-            )
-        except Exception:
-            log.exception("could not publish an error reply to agent %d", agent_id)
+        """Send the typed, signed ErrorMessage for a refused request (never raises)."""
+        code = self.replies.error(agent_id, exc, level, key_set_id=key_set_id)
+        self.metrics.error(code)
 
     # -- status --------------------------------------------------------------------------------
     def status(self) -> EdgeStatus:
@@ -617,7 +520,7 @@ class EdgeDaemon:
         """Publish one EdgeStatus (best effort: status is advisory)."""
         try:
             key = K.edge_status_key(self.config.fleet, self.config.edge_id)
-            self._publish(key, encode(self.status()))
+            self.replies.publish(key, encode(self.status()))
         except Exception as exc:
             log.debug("status not published: %s", exc)
 
