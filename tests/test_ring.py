@@ -8,6 +8,7 @@ read the keystream exactly as the documented rejection rule does (golden vectors
 
 from __future__ import annotations
 
+import warnings
 from functools import cache
 from typing import Final
 
@@ -124,6 +125,35 @@ def test_mul_small_and_from_signed(data: st.DataObject) -> None:
     signed = ring.from_signed(np.array(s, dtype=np.int64))
     canonical(ring, signed)
     assert ints(ring, signed) == [v % q for v in s]
+
+
+#: (a, b) pairs of uint64 scalars whose sum, difference or b·s overflows 64 bits
+WRAPPING: Final = [
+    (2**64 - 1, 1),
+    (2**64 - 1, 2**64 - 1),
+    (2**63, 2**63),
+    (0, 1),
+    (1, 2**64 - 1),
+    (12345, 2**63 + 99),
+]
+
+
+@pytest.mark.parametrize("q", [2**64, 2**40])
+@pytest.mark.parametrize(("a", "b"), WRAPPING)
+def test_u64_scalar_arithmetic_wraps_without_warnings(q: int, a: int, b: int) -> None:
+    """One ciphertext's b and A·sk are numpy uint64 *scalars*: numpy warns when scalar
+    arithmetic overflows (arrays wrap silently), so U64Ring must wrap them without a warning."""
+    ring = U64Ring(q)
+    xa, xb = ring.from_ints([a])[0], ring.from_ints([b])[0]  # as a row's b is indexed out
+    assert all(type(v) is np.uint64 for v in (xa, xb))  # numpy scalars, not 0-d arrays
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        s, d = ring.add(xa, xb), ring.sub(xa, xb)
+        fused = [(v, ring.muladd_small(xa, xb, v)) for v in (3, -1, 2**63 - 1, -(2**63))]
+    assert int(s) == (a + b) % 2**64 % q
+    assert int(d) == (a - b) % 2**64 % q
+    for v, r in fused:
+        assert int(r) == (a + b * v) % 2**64 % q
 
 
 @PROPERTY
