@@ -12,7 +12,7 @@ from typing import Any, Final
 
 import pytest
 
-from heform.bench import crypto, kinds
+from heform.bench import _timing, crypto, kinds
 from heform.commands import bench
 
 KEYS: Final = {
@@ -127,7 +127,7 @@ def test_preset_names() -> None:
 
 
 def test_slow_calls_are_predicted_and_cut() -> None:
-    pred = crypto._Predictor({"op": 2})
+    pred = _timing.Predictor({"op": 2})
     assert pred.skip("op", 10, 60.0) == ""
     pred.record("op", 10, 1.0)
     assert pred.predict("op", 100) == pytest.approx(100.0)
@@ -138,5 +138,5 @@ def test_slow_calls_are_predicted_and_cut() -> None:
         while time.perf_counter() < end:
             pass
 
-    slow, out = crypto._slow_time("op", 10, busy, crypto._Predictor({"op": 1}), 0.1, 3)
+    slow, out = _timing.slow_time("op", 10, busy, _timing.Predictor({"op": 1}), 0.1, 3)
     assert slow.seconds is None and out is None and "deadline" in slow.note
