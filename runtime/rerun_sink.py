@@ -31,20 +31,38 @@ coloured by distance error), ``world/lidar/{i}`` (Points2D) from the sim;
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import logging
-import os
-import shutil
-import socket
-import subprocess
-import time
-import uuid
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Final, Literal
-from urllib.parse import quote
+from typing import TYPE_CHECKING, Any, Final
+
+# The flag and the viewer child live in their own modules; this module is where every
+# process imports them from (one place for all of heform's rerun).
+from runtime.rerun_mode import (
+    APP_ID,
+    DEFAULT_MODE,
+    RECORDING_ID_ENV,
+    RERUN_MODE_ENV,
+    RerunMode,
+    RerunModeError,
+    add_rerun_arguments,
+    agent_process,
+    has_display,
+    mode_from_args,
+    parse_rerun_mode,
+    resolve_recording_id,
+    save_path_for,
+)
+from runtime.rerun_viewer import (
+    LOOPBACK,
+    RerunViewerError,
+    WebViewer,
+    rerun_binary,
+    start_web_viewer,
+    web_viewer_url,
+)
 
 if TYPE_CHECKING:
     import numpy.typing as npt
@@ -77,18 +95,8 @@ __all__ = [
 
 log = logging.getLogger("heform.rerun")
 
-APP_ID: Final[str] = "heform"
-RECORDING_ID_ENV: Final[str] = "HEFORM_RERUN_RECORDING_ID"
-RERUN_MODE_ENV: Final[str] = "HEFORM_RERUN"
-MODE_KINDS: Final[tuple[str, ...]] = ("auto", "spawn", "web", "save", "connect", "off")
-DEFAULT_MODE: Final[str] = "auto"
 SPAWN_PORT: Final[int] = 9876
-DEFAULT_WEB_PORT: Final[int] = 9090
-LOOPBACK: Final[str] = "127.0.0.1"
 DEFAULT_CONNECT_URL: Final[str] = f"rerun+http://{LOOPBACK}:{SPAWN_PORT}/proxy"
-# The viewer child binds two ports; it is usually up in well under a second.
-VIEWER_START_TIMEOUT_S: Final[float] = 20.0
-VIEWER_STOP_TIMEOUT_S: Final[float] = 5.0
 # Distinct, saturated colours (ColorBrewer Set1) that the viewer's own UI does not use.
 ROBOT_COLORS: Final[tuple[tuple[int, int, int], ...]] = (
     (228, 26, 28),
@@ -107,262 +115,6 @@ TRAIL_RADIUS_M: Final[float] = 0.005
 LIDAR_RADIUS_M: Final[float] = 0.01
 # Trails keep the most recent points only: a full history would grow every logged strip.
 TRAIL_MAX_POINTS: Final[int] = 2000
-
-ModeKind = Literal["auto", "spawn", "web", "save", "connect", "off"]
-
-
-class RerunModeError(ValueError):
-    """A ``--rerun`` value that is not one of the documented modes."""
-
-
-class RerunViewerError(RuntimeError):
-    """The web viewer child could not be started."""
-
-
-@dataclass(frozen=True, slots=True)
-class RerunMode:
-    """A parsed ``--rerun`` value: kind plus its argument (path, url or web port)."""
-
-    kind: ModeKind
-    path: Path | None = None
-    url: str | None = None
-    web_port: int | None = None
-
-    def __str__(self) -> str:
-        """The flag text that parses back to this mode."""
-        if self.kind == "save":
-            return f"save:{self.path}"
-        if self.kind == "connect" and self.url is not None:
-            return f"connect:{self.url}"
-        if self.kind == "web" and self.web_port is not None:
-            return f"web:{self.web_port}"
-        return self.kind
-
-    def resolved(self, env: Mapping[str, str] | None = None) -> RerunMode:
-        """``auto`` made concrete: spawn with a display, web without."""
-        if self.kind != "auto":
-            return self
-        return RerunMode("spawn") if has_display(env) else RerunMode("web")
-
-
-def parse_rerun_mode(text: str) -> RerunMode:
-    """Parse ``spawn|web[:PORT]|save:PATH|connect[:URL]|off|auto`` (RerunModeError otherwise)."""
-    if not isinstance(text, str):
-        raise RerunModeError(f"rerun mode must be a string, got {text!r}")
-    raw = text.strip()
-    kind, sep, arg = raw.partition(":")
-    kind = kind.lower()
-    if kind not in MODE_KINDS:
-        raise RerunModeError(
-            f"unknown rerun mode {text!r}: use spawn, web[:PORT], save:PATH, connect[:URL],"
-            " off or auto"
-        )
-    if kind in ("auto", "spawn", "off"):
-        if sep:
-            raise RerunModeError(f"rerun mode {kind!r} takes no argument, got {text!r}")
-        return RerunMode(kind)  # type: ignore[arg-type]
-    if kind == "save":
-        if not arg.strip():
-            raise RerunModeError(f"rerun mode save needs a path: save:PATH, got {text!r}")
-        return RerunMode("save", path=Path(arg.strip()))
-    if kind == "connect":
-        if not sep:
-            return RerunMode("connect")
-        url = arg.strip()
-        if not url.startswith(("rerun://", "rerun+http://", "rerun+https://")):
-            raise RerunModeError(
-                f"rerun connect URL must start with rerun+http://, rerun+https:// or rerun://,"
-                f" got {url!r}"
-            )
-        return RerunMode("connect", url=url)
-    # web
-    if not sep:
-        return RerunMode("web")
-    try:
-        port = int(arg.strip())
-    except ValueError:
-        raise RerunModeError(f"rerun web port must be an integer, got {arg!r}") from None
-    if not 0 <= port <= 65535:
-        raise RerunModeError(f"rerun web port must be in 0..65535, got {port}")
-    return RerunMode("web", web_port=port)
-
-
-def has_display(env: Mapping[str, str] | None = None) -> bool:
-    """Whether a native viewer window can open ($DISPLAY or $WAYLAND_DISPLAY set)."""
-    e = os.environ if env is None else env
-    return bool(e.get("DISPLAY") or e.get("WAYLAND_DISPLAY"))
-
-
-def resolve_recording_id(value: str | None = None, env: Mapping[str, str] | None = None) -> str:
-    """The shared recording id: the flag, else $HEFORM_RERUN_RECORDING_ID, else a new UUID."""
-    e = os.environ if env is None else env
-    for candidate in (value, e.get(RECORDING_ID_ENV)):
-        if candidate and candidate.strip():
-            return candidate.strip()
-    return str(uuid.uuid4())
-
-
-def save_path_for(path: str | Path, process: str | None = None) -> Path:
-    """The .rrd file process ``process`` writes for ``save:PATH`` (None: PATH itself)."""
-    p = Path(path)
-    if not process:
-        return p
-    suffix = p.suffix or ".rrd"
-    return p.with_name(f"{p.stem if p.suffix else p.name}.{process}{suffix}")
-
-
-def agent_process(agent: int) -> str:
-    """Process name of agent ``agent`` (0-based) for save paths: ``agent1``, ``agent2``…"""
-    return f"agent{agent + 1}"
-
-
-def add_rerun_arguments(parser: argparse.ArgumentParser) -> None:
-    """Register ``--rerun MODE`` and ``--rerun-recording-id ID`` (the same on every program)."""
-    group = parser.add_argument_group("rerun")
-    group.add_argument(
-        "--rerun", default=None, metavar="MODE", type=_mode_arg,
-        help="rerun output: auto (default: spawn with a display, else web), spawn, web[:PORT],"
-        " save:PATH, connect[:URL] or off; default from $HEFORM_RERUN",
-    )  # fmt: skip
-    group.add_argument(
-        "--rerun-recording-id", default=None, metavar="ID",
-        help=f"recording id shared by all processes of a run (default ${RECORDING_ID_ENV}, else"
-        " a new UUID)",
-    )  # fmt: skip
-
-
-def _mode_arg(text: str) -> RerunMode:
-    """argparse type: RerunModeError becomes a usage error."""
-    try:
-        return parse_rerun_mode(text)
-    except RerunModeError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
-def mode_from_args(args: argparse.Namespace, env: Mapping[str, str] | None = None) -> RerunMode:
-    """The mode given by ``--rerun``, else $HEFORM_RERUN, else auto."""
-    mode = getattr(args, "rerun", None)
-    if isinstance(mode, RerunMode):
-        return mode
-    if isinstance(mode, str):
-        return parse_rerun_mode(mode)
-    e = os.environ if env is None else env
-    return parse_rerun_mode(e.get(RERUN_MODE_ENV) or DEFAULT_MODE)
-
-
-def rerun_binary() -> str:
-    """Path of the ``rerun`` viewer binary shipped with rerun-sdk (PATH as a fallback)."""
-    override = os.environ.get("RERUN_CLI_PATH")
-    if override:
-        return override
-    try:
-        import rerun_cli
-
-        bundled = Path(rerun_cli.__file__).with_name("rerun")
-        if bundled.is_file():
-            return str(bundled)
-    except ImportError:
-        pass
-    found = shutil.which("rerun")
-    if found is None:
-        raise RerunViewerError("no rerun viewer binary (install rerun-sdk)")
-    return found
-
-
-def free_port(host: str = LOOPBACK) -> int:
-    """A currently unused TCP port on ``host`` (the OS picks it)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return int(s.getsockname()[1])
-
-
-def port_is_free(port: int, host: str = LOOPBACK) -> bool:
-    """Whether ``port`` can be bound on ``host`` right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        try:
-            s.bind((host, port))
-        except OSError:
-            return False
-        return True
-
-
-def _accepts(port: int, host: str = LOOPBACK) -> bool:
-    """Whether something listens on host:port."""
-    with contextlib.suppress(OSError), socket.create_connection((host, port), timeout=0.2):
-        return True
-    return False
-
-
-def grpc_url(port: int, host: str = LOOPBACK) -> str:
-    """The rerun proxy URL SDKs connect to."""
-    return f"rerun+http://{host}:{port}/proxy"
-
-
-def web_viewer_url(web_port: int, grpc_port: int, host: str = LOOPBACK) -> str:
-    """The browser URL of a web viewer that connects to the gRPC proxy on ``grpc_port``."""
-    return f"http://{host}:{web_port}/?url={quote(grpc_url(grpc_port, host), safe='')}"
-
-
-@dataclass
-class WebViewer:
-    """A ``rerun --serve-web`` child bound to 127.0.0.1: its ports, URLs and process."""
-
-    process: subprocess.Popen[bytes]
-    web_port: int
-    grpc_port: int
-
-    @property
-    def url(self) -> str:
-        """What to open in a browser."""
-        return web_viewer_url(self.web_port, self.grpc_port)
-
-    @property
-    def grpc_url(self) -> str:
-        """What SDKs (other processes: ``--rerun connect:URL``) stream to."""
-        return grpc_url(self.grpc_port)
-
-    def stop(self) -> None:
-        """Terminate the child (SIGTERM, then SIGKILL after a grace period)."""
-        if self.process.poll() is not None:
-            return
-        self.process.terminate()
-        try:
-            self.process.wait(VIEWER_STOP_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            self.process.kill()
-            self.process.wait(VIEWER_STOP_TIMEOUT_S)
-
-
-def start_web_viewer(web_port: int | None = None, grpc_port: int | None = None) -> WebViewer:
-    """Start ``rerun --serve-web --bind 127.0.0.1`` and wait until both ports accept."""
-    if web_port is None:
-        web_port = DEFAULT_WEB_PORT if port_is_free(DEFAULT_WEB_PORT) else free_port()
-    elif web_port == 0:
-        web_port = free_port()
-    grpc = grpc_port or free_port()
-    argv = [
-        rerun_binary(),
-        "--serve-web",
-        "--bind", LOOPBACK,
-        "--port", str(grpc),
-        "--web-viewer-port", str(web_port),
-    ]  # fmt: skip
-    # The viewer's INFO lines would drown the caller's output; warnings and errors still show.
-    env = {**os.environ, "RUST_LOG": os.environ.get("RUST_LOG", "warn")}
-    proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, env=env)
-    viewer = WebViewer(proc, web_port, grpc)
-    deadline = time.monotonic() + VIEWER_START_TIMEOUT_S
-    while not (_accepts(grpc) and _accepts(web_port)):
-        if proc.poll() is not None:
-            raise RerunViewerError(
-                f"rerun web viewer exited with code {proc.returncode} (ports {web_port}, {grpc}"
-                " in use?)"
-            )
-        if time.monotonic() > deadline:
-            viewer.stop()
-            raise RerunViewerError(f"rerun web viewer not up after {VIEWER_START_TIMEOUT_S} s")
-        time.sleep(0.05)
-    return viewer
 
 
 def agent_path(agent: int, what: str, edge: str | None = None) -> str:
