@@ -9,13 +9,12 @@ obeys: it must not be writable by group or others.
 
 from __future__ import annotations
 
-import os
-import stat
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Final
 
 from protocol.auth import AuthError, TrustedEdges, parse_trust_text
+from runtime.private_files import WRITE_BITS, FilePolicy, read_private
 
 _MAX_TRUST_FILE: Final = 64 * 1024
 
@@ -24,26 +23,21 @@ class TrustFileError(AuthError):
     """The trust file is missing, unsafe or names no valid edge key."""
 
 
+#: public, but it decides whom the agent obeys: nobody else may write it or its directory
+POLICY: Final = FilePolicy(
+    what="trust file",
+    error=TrustFileError,
+    forbidden_bits=WRITE_BITS,
+    max_bytes=_MAX_TRUST_FILE,
+    mode=0o644,
+    root_may_own=True,
+    fix_mode="chmod go-w",
+)
+
+
 def load_trust_file(path: Path) -> TrustedEdges:
-    """The keys of ``path`` (regular file, not a symlink, not group/other-writable)."""
-    try:
-        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC)
-    except FileNotFoundError:
-        raise TrustFileError(f"{path}: no such trust file") from None
-    except OSError as exc:
-        raise TrustFileError(f"cannot open trust file {path}: {exc.strerror}") from None
-    with os.fdopen(fd, "rb") as f:
-        st = os.fstat(f.fileno())
-        if not stat.S_ISREG(st.st_mode):
-            raise TrustFileError(f"{path} is not a regular file")
-        if st.st_mode & 0o022:
-            raise TrustFileError(
-                f"{path} is writable by group/others (mode {stat.S_IMODE(st.st_mode):o}):"
-                f" anyone who can edit it picks whom the agent obeys; chmod go-w {path}"
-            )
-        data = f.read(_MAX_TRUST_FILE + 1)
-    if len(data) > _MAX_TRUST_FILE:
-        raise TrustFileError(f"{path} is larger than {_MAX_TRUST_FILE} bytes")
+    """The keys of ``path`` (checked as runtime/private_files.py says; 0644 is fine)."""
+    data = read_private(Path(path), POLICY)
     try:
         return parse_trust_text(data.decode("utf-8"))
     except (UnicodeDecodeError, AuthError) as exc:

@@ -8,12 +8,11 @@ format of an agent's ``--trust`` file).
 
 from __future__ import annotations
 
-import os
-import stat
 from pathlib import Path
 from typing import Final
 
 from protocol.auth import AuthError, EdgeSigner, format_public_key, peek_key_set_id
+from runtime.private_files import FilePolicy, create_private, read_or_create, read_private
 
 __all__ = [
     "SigningKeyError",
@@ -36,57 +35,42 @@ def public_key_path(path: Path) -> Path:
     return path.with_name(path.name + ".pub")
 
 
-def create_signing_key(path: Path) -> EdgeSigner:
-    """Make a fresh key at ``path`` (0600, must not exist) and ``PATH.pub``; return it."""
-    signer = EdgeSigner.generate()
-    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC
-    try:
-        fd = os.open(path, flags, 0o600)
-    except FileExistsError:
-        raise SigningKeyError(f"{path} exists already") from None
-    except OSError as exc:
-        raise SigningKeyError(f"cannot create {path}: {exc.strerror}") from None
-    with os.fdopen(fd, "wb") as f:
-        f.write(signer.to_pem())
+#: the signing key is a secret: as an agent's key file (runtime/private_files.py)
+POLICY: Final = FilePolicy(what="signing key", error=SigningKeyError, max_bytes=_MAX_KEY_FILE)
+
+
+def _pem(signer: EdgeSigner, path: Path) -> bytes:
+    """The key's PEM, and its public half written beside it (a trust-file line)."""
     public_key_path(path).write_text(format_public_key(signer.public_key) + "\n")
-    return signer
+    return signer.to_pem()
 
 
-def load_signing_key(path: Path) -> EdgeSigner:
-    """Read the key at ``path``: a regular file of ours, no group/other access, not a link."""
-    try:
-        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC)
-    except FileNotFoundError:
-        raise SigningKeyError(f"{path}: no such signing key file") from None
-    except OSError as exc:
-        raise SigningKeyError(f"cannot open {path}: {exc.strerror} (a symlink?)") from None
-    with os.fdopen(fd, "rb") as f:
-        st = os.fstat(f.fileno())
-        if not stat.S_ISREG(st.st_mode):
-            raise SigningKeyError(f"{path} is not a regular file")
-        if st.st_uid != os.getuid():
-            raise SigningKeyError(f"{path} belongs to another user")
-        if st.st_mode & 0o077:
-            raise SigningKeyError(
-                f"{path} is accessible to group/others (mode {stat.S_IMODE(st.st_mode):o}):"
-                f" chmod 600 {path}"
-            )
-        data = f.read(_MAX_KEY_FILE + 1)
-    if len(data) > _MAX_KEY_FILE:
-        raise SigningKeyError(f"{path} is too large for a signing key")
+def _parse(path: Path, data: bytes) -> EdgeSigner:
     try:
         return EdgeSigner.from_pem(data)
     except AuthError as exc:
         raise SigningKeyError(f"{path}: {exc}") from None
 
 
+def create_signing_key(path: Path) -> EdgeSigner:
+    """Make a fresh key at ``path`` (0600, must not exist) and ``PATH.pub``; return it."""
+    signer = EdgeSigner.generate()
+    create_private(Path(path), signer.to_pem(), POLICY)
+    _pem(signer, Path(path))
+    return signer
+
+
+def load_signing_key(path: Path) -> EdgeSigner:
+    """Read the key at ``path``: a regular file of ours, no group/other access, not a link."""
+    return _parse(Path(path), read_private(Path(path), POLICY))
+
+
 def load_or_create_signing_key(path: Path) -> EdgeSigner:
     """The key at ``path``, made (with ``PATH.pub``) if the file does not exist yet."""
-    if not os.path.lexists(path):
-        try:
-            return create_signing_key(path)
-        except SigningKeyError:
-            if not os.path.lexists(path):
-                raise
-            # another process made it between the check and the create: read theirs
-    return load_signing_key(path)
+    path = Path(path)
+    fresh = EdgeSigner.generate()
+    data, created = read_or_create(path, fresh.to_pem, POLICY)
+    if created:
+        _pem(fresh, path)
+        return fresh
+    return _parse(path, data)

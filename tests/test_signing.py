@@ -39,7 +39,7 @@ def test_unsafe_signing_keys_are_refused(tmp_path: Path) -> None:
     os.chmod(path, 0o600)
     link = tmp_path / "link.key"
     link.symlink_to(path)
-    with pytest.raises(SigningKeyError, match="symlink"):
+    with pytest.raises(SigningKeyError, match="symbolic link"):
         load_signing_key(link)
     with pytest.raises(SigningKeyError, match="no such"):
         load_signing_key(tmp_path / "missing.key")
@@ -55,7 +55,7 @@ def test_trust_files_writable_by_others_or_empty_are_refused(tmp_path: Path) -> 
     write_trust_file(path, [format_public_key(bytes(range(32)))])
     assert len(load_trust_file(path)) == 1
     os.chmod(path, 0o666)
-    with pytest.raises(TrustFileError, match="writable by group/others"):
+    with pytest.raises(TrustFileError, match=r"writable by group or others .*chmod go-w"):
         load_trust_file(path)
     path.write_text("# nothing\n")
     path.chmod(0o644)
@@ -63,3 +63,24 @@ def test_trust_files_writable_by_others_or_empty_are_refused(tmp_path: Path) -> 
         load_trust_file(path)
     with pytest.raises(TrustFileError, match="no such"):
         load_trust_file(tmp_path / "none.txt")
+
+
+def test_key_and_trust_files_refuse_a_directory_others_can_write(tmp_path: Path) -> None:
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    shared.chmod(0o777)
+    with pytest.raises(SigningKeyError, match="chmod go-w"):
+        create_signing_key(shared / "edge.key")
+    assert not (shared / "edge.key").exists()
+    (shared / "trust.txt").write_text(format_public_key(bytes(32)) + "\n")
+    with pytest.raises(TrustFileError, match=r"directory .* group or others"):
+        load_trust_file(shared / "trust.txt")
+
+
+def test_a_signing_key_swapped_for_a_link_is_not_followed(tmp_path: Path) -> None:
+    real = tmp_path / "real.key"
+    create_signing_key(real)
+    path = tmp_path / "edge.key"
+    path.symlink_to(real)
+    with pytest.raises(SigningKeyError, match="symbolic link"):
+        load_or_create_signing_key(path)
