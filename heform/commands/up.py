@@ -12,10 +12,8 @@ With ``--json`` the run's metrics are printed on stdout (children never write to
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import logging
-import os
 import shutil
 import sys
 import tempfile
@@ -23,7 +21,35 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Final
+from typing import TYPE_CHECKING, Any, Final
+
+from heform.commands._up_files import RunFiles, make_trust, run_files, tail, writable
+from heform.commands._up_report import (
+    INSECURE_KEYS_WARNING,
+    aggregate,
+    merge_trace,
+    print_table,
+    run_report,
+)
+from heform.supervisor import (
+    Child,
+    ChildSpec,
+    Supervisor,
+    SupervisorError,
+    free_port,
+    port_accepting,
+    tcp_endpoint,
+)
+
+if TYPE_CHECKING:
+    import zenoh
+
+    from heform.commands._up_observer import Observer
+    from protocol.control.scenario import Scenario
+    from runtime.rerun_sink import WebViewer
+
+# aggregate and merge_trace are this command's public figures (tests, the live fleet).
+__all__ = ["HELP", "NAME", "add_arguments", "aggregate", "merge_trace", "run"]
 
 NAME: Final[str] = "up"
 HELP: Final[str] = "Start router, edge, world and agents as supervised processes and run."
@@ -40,16 +66,6 @@ AGENTS_READY_S: Final[float] = 60.0
 SIM_READY_S: Final[float] = 60.0
 # After the world ends the run, agents acknowledge and exit within this bound.
 AGENTS_EXIT_S: Final[float] = 30.0
-# The world's state fields copied into the run's JSON besides the summary keys.
-SIM_STATE_KEYS: Final[tuple[str, ...]] = (
-    "completed", "held_steps", "overruns", "wall_time_s", "cpu_s",
-)  # fmt: skip
-# Lines of a failed child's log shown on stderr.
-LOG_TAIL_LINES: Final[int] = 30
-INSECURE_KEYS_WARNING: Final[str] = (
-    "WARNING: INSECURE KEYS: every agent's keys come from the public seed"
-    " --insecure-key-seed {seed}; anyone who knows it decrypts the whole run"
-)
 
 log = logging.getLogger("heform.up")
 
@@ -126,185 +142,117 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_rerun_arguments(parser)
 
 
-# -- aggregation ---------------------------------------------------------------------------------
+# -- before the run: flags, scenario, endpoint, files ------------------------------------------
 
 
-def aggregate(
-    state: dict[str, Any] | None,
-    agents: list[dict[str, Any] | None],
-    edge_labels: tuple[str, ...],
-) -> dict[str, Any]:
-    """The run's metrics: ``heform simulate --json``'s keys plus latency and deadlines."""
-    from runtime.stats import percentile
-
-    present = [a for a in agents if a is not None]
-    mu: dict[str, float] = {}
-    for a in present:
-        mu.update(a.get("mu_hat_final", {}))
-    samples = [x for a in present for x in a.get("latency_samples_ms", [])]
-    return {
-        "steps": None if state is None else state.get("steps"),
-        "mu_hat_final": {k: mu[k] for k in edge_labels if k in mu},
-        "mu_hat_max_abs_diff_vs_plain": max(
-            (a["mu_hat_max_abs_diff_vs_plain"] for a in present), default=None
-        ),
-        "distance_error_final_max": None if state is None else state["distance_error_final_max"],
-        "centroid_speed_final": None if state is None else state["centroid_speed_final"],
-        "noise_bits_used_max": max((a["noise_bits_used_max"] for a in present), default=None),
-        "decrypt_errors": sum(a["decrypt_errors"] for a in present),
-        "latency_p50_ms": percentile(samples, 50),
-        "latency_p99_ms": percentile(samples, 99),
-        "missed_deadlines": sum(a["missed_deadlines"] for a in present),
-        "final_distances": None if state is None else state.get("final_distances"),
-        "distance_errors": None if state is None else state.get("distance_errors"),
-        "agents_reporting": len(present),
-    }
+def _error(text: str) -> int:
+    """Print ``heform up: error: text`` on stderr; the exit code of a configuration error."""
+    print(f"heform up: error: {text}", file=sys.stderr)
+    return EXIT_CONFIG
 
 
-def merge_trace(
-    state: dict[str, Any] | None,
-    agents: list[dict[str, Any] | None],
-    edge_labels: tuple[str, ...],
-    ts: float,
-) -> dict[str, Any]:
-    """One per-step trace of the run: series over t = 0…steps, keyed ``what/EDGE``.
+def _load_scenario(args: argparse.Namespace) -> Scenario | None:
+    """The run's scenario, with the preset checked (None after printing why not)."""
+    from protocol.control.graphs import GraphError
+    from protocol.control.law import ControlGains, GainsError
+    from protocol.control.scenario import ScenarioError, build_scenario
+    from protocol.crypto.errors import CryptoError
+    from protocol.crypto.params import get_preset
 
-    Head-side distance errors come from the world's true positions; μ̂ from the tail agent of
-    each estimating edge (μ̂(0) = 0, then its value after step t − 1; a step without a fresh
-    result keeps the previous value).
-    """
-    rows = [] if state is None else state.get("distance_error_trace") or []
-    n = len(rows)
-    series: dict[str, list[float]] = {"t": [round(k * ts, 9) for k in range(n)]}
-    for k, lab in enumerate(edge_labels):
-        series[f"distance_error/{lab}"] = [float(r[k]) for r in rows]
-    for a in agents:
-        tr = None if a is None else a.get("mu_hat_trace")
-        if not tr:
-            continue
-        after = dict(zip(tr["t"], tr["mu_hat"], strict=True))
-        for j, lab in enumerate(tr["edges"]):
-            vals, cur = [], 0.0
-            for step in range(n):
-                if step - 1 in after:
-                    cur = float(after[step - 1][j])
-                vals.append(cur)
-            series[f"mu_hat/{lab}"] = vals
-    return {"ts": ts, "steps": max(0, n - 1), "trace": series}
+    try:
+        scenario = build_scenario(args.graph, args.mu, gains=ControlGains(ts=args.ts))
+        get_preset(args.preset)
+    except (GraphError, ScenarioError, GainsError, CryptoError) as exc:
+        _error(str(exc))
+        return None
+    return scenario
 
 
-def _cpu_by_role(
-    edge: dict[str, Any] | None, agents: list[dict[str, Any] | None], state: dict[str, Any] | None
-) -> dict[str, float | None]:
-    """CPU seconds each kind of process used over the run, start-up included (None: no report).
-
-    A steadier figure than missed deadlines on a host whose speed swings: the work is the
-    same from run to run, the waiting is not. The router reports nothing.
-    """
-    reported = [a["cpu_s"] for a in agents if a is not None and a.get("cpu_s") is not None]
-    return {
-        "edge": None if edge is None else edge.get("cpu_s"),
-        "world": None if state is None else state.get("cpu_s"),
-        "agents": round(sum(reported), 3) if reported else None,
-    }
-
-
-def _agent_brief(a: dict[str, Any]) -> dict[str, Any]:
-    """One agent's metrics without the raw per-step samples (latencies, μ̂ trace)."""
-    return {k: v for k, v in a.items() if k not in ("latency_samples_ms", "mu_hat_trace")}
-
-
-def _print_table(out: dict[str, Any]) -> None:
-    """Short human summary."""
-    print(
-        f"heform up: {out['steps']} steps, graph {out['graph']}, preset {out['preset']},"
-        f" {'lockstep' if out['lockstep'] else 'real time'}, {out['world']} world,"
-        f" wall {out['wall_time_s']:.1f} s"
-    )
-    for label, d in (out.get("final_distances") or {}).items():
-        mu = out["mu_hat_final"].get(label)
-        print(
-            f"  edge {label}: mu_hat {'-' if mu is None else f'{mu:.6f}'}, distance {d:.6f} m,"
-            f" error {out['distance_errors'][label]:+.2e} m"
+def _flags_problem(args: argparse.Namespace, scenario: Scenario) -> str | None:
+    """What is wrong with the agent count, trace file or duration (None: nothing)."""
+    n = scenario.graph.n_agents
+    n_agents = n if args.agents is None else args.agents
+    if n_agents != n:
+        return (
+            f"--agents {n_agents} but graph {scenario.graph.name!r} has {n} agents (one per robot)"
         )
-    print(
-        f"  latency p50/p99 {_fmt(out['latency_p50_ms'])}/{_fmt(out['latency_p99_ms'])} ms,"
-        f" missed deadlines {out['missed_deadlines']}, decrypt errors {out['decrypt_errors']},"
-        f" |mu_hat - shadow| max {_fmt(out['mu_hat_max_abs_diff_vs_plain'], '.2e')}"
-    )
-    print(f"  security: preset {out['preset']}: {out['security_note']}")
-    if out.get("insecure_key_seed") is not None:
-        print("  " + INSECURE_KEYS_WARNING.format(seed=out["insecure_key_seed"]))
+    if args.trace_out is not None and not writable(args.trace_out):
+        return f"cannot write the trace to {args.trace_out}"
+    if args.duration <= 0:
+        return "--duration must be positive"
+    return None
 
 
-def _fmt(x: float | None, spec: str = ".2f") -> str:
-    return "-" if x is None else format(x, spec)
+def _router_address(args: argparse.Namespace) -> tuple[str, int] | str:
+    """The router's host and port (port 0: a free one), or why it cannot listen there."""
+    hostport = tcp_endpoint(args.listen)
+    if hostport is None:
+        return f"--listen needs tcp/HOST:PORT, got {args.listen}"
+    host, port = hostport
+    if port == 0:
+        port = free_port(host)
+    if port_accepting(host, port):
+        return f"something already listens on tcp/{host}:{port}"
+    return host, port
 
 
-# -- observation of the system ----------------------------------------------------------------
+# -- the supervised run ------------------------------------------------------------------------
 
 
-class Observer:
-    """A passive client session: sees the edge's and agents' tokens and the world's status."""
+@dataclass
+class Outcome:
+    """How the supervised part of a run ended: status, children's exit codes, wall time."""
 
-    def __init__(self, session: Any, fleet: str) -> None:
-        from protocol import keys as K
-        from protocol import sim_messages as S
-
-        self.edge_alive = threading.Event()
-        self.sim_seen = threading.Event()
-        self.ready: set[int] = set()
-        self._lock = threading.Lock()
-        self._entities = [
-            session.liveliness().declare_subscriber(
-                K.edge_alive_pattern(fleet), self._on_token, history=True
-            ),
-            session.liveliness().declare_subscriber(
-                K.agent_alive_pattern(fleet), self._on_agent_token, history=True
-            ),
-            session.declare_subscriber(S.status_key(fleet), self._on_status),
-        ]
-
-    def _on_token(self, sample: Any) -> None:
-        import zenoh
-
-        if sample.kind == zenoh.SampleKind.PUT:
-            self.edge_alive.set()
-
-    def _on_agent_token(self, sample: Any) -> None:
-        import zenoh
-
-        from protocol import keys as K
-
-        try:
-            agent = K.parse_agent_key(str(sample.key_expr)).agent_id
-        except Exception:
-            return
-        with self._lock:
-            if sample.kind == zenoh.SampleKind.PUT:
-                self.ready.add(agent)
-            else:
-                self.ready.discard(agent)
-
-    def _on_status(self, _sample: Any) -> None:
-        self.sim_seen.set()
-
-    def agents_ready(self, n: int) -> bool:
-        """Every agent 0..n-1 holds its liveliness token (registered and warmed up)."""
-        with self._lock:
-            return all(i in self.ready for i in range(n))
-
-    def close(self) -> None:
-        """Undeclare the subscriptions."""
-        for e in self._entities:
-            with contextlib.suppress(Exception):
-                e.undeclare()
+    status: str
+    codes: dict[str, int]
+    failed: Child | None
+    wall: float
 
 
-# -- the run -----------------------------------------------------------------------------------
+@dataclass
+class Launch:
+    """How this run starts its children: interpreter, shared flags, where their logs go."""
+
+    args: argparse.Namespace
+    files: RunFiles
+    rerun_flags: list[str] = field(default_factory=list)
+
+    @property
+    def py(self) -> list[str]:
+        """This interpreter's ``heform``."""
+        return [sys.executable, "-m", "heform"]
+
+    @property
+    def level(self) -> list[str]:
+        """Every child's log level (INFO with --verbose)."""
+        return ["--log-level", "INFO" if self.args.verbose else "WARNING"]
+
+    @property
+    def bus(self) -> list[str]:
+        """The router to connect to and the fleet."""
+        return ["--connect", self.files.endpoint, "--fleet", self.args.fleet]
+
+    @property
+    def common(self) -> list[str]:
+        """What the agents and the world share: bus, graph, Ts and mismatches."""
+        a = self.args
+        return [
+            *self.bus, "--graph", a.graph, "--ts", str(a.ts),
+            *[x for m in (a.mu or []) for x in ("--mu", m)],
+        ]  # fmt: skip
+
+    def child(self, name: str, argv: list[str], **kw: Any) -> ChildSpec:
+        """A child spec whose log goes to the run dir (stderr with --verbose)."""
+        log_path = self.files.run_dir / f"{name}.log"
+        self.files.logs[name] = log_path
+        return ChildSpec(
+            name=name, argv=argv, log_path=None if self.args.verbose else log_path, **kw
+        )
 
 
-def _rerun_children(args: argparse.Namespace, sup: Any) -> tuple[list[str], Any]:
+def _rerun_children(
+    args: argparse.Namespace, sup: Supervisor
+) -> tuple[list[str], WebViewer | None]:
     """The --rerun flags every child gets, and a web viewer this process owns (or None)."""
     from runtime.rerun_sink import mode_from_args, resolve_recording_id, start_web_viewer
 
@@ -321,193 +269,134 @@ def _rerun_children(args: argparse.Namespace, sup: Any) -> tuple[list[str], Any]
     return ["--rerun", flag, "--rerun-recording-id", rid], viewer
 
 
-def _tail(path: Path, lines: int = LOG_TAIL_LINES) -> str:
-    try:
-        return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
-    except OSError:
-        return "(no log)"
-
-
-def _writable(path: Path) -> bool:
-    """``path`` can be created or overwritten as a file (checked before a run, not after)."""
-    if path.is_dir():
-        return False
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-    except OSError:
-        return False
-    return os.access(path.parent, os.W_OK) and (not path.exists() or os.access(path, os.W_OK))
-
-
-def run(args: argparse.Namespace) -> int:
-    """Start everything, wait for the run to end, stop everything, report."""
-    from heform.supervisor import (
-        ChildSpec,
-        Supervisor,
-        SupervisorError,
-        free_port,
-        port_accepting,
-        tcp_endpoint,
+def _start_router(sup: Supervisor, launch: Launch) -> None:
+    """The router, ready when its port accepts."""
+    f = launch.files
+    sup.start(
+        launch.child(
+            "router",
+            [*launch.py, "router", "--listen", f.endpoint, *launch.level],
+            ready=lambda: port_accepting(f.host, f.port),
+            ready_timeout_s=ROUTER_READY_S,
+        )
     )
-    from protocol.control.graphs import GraphError
-    from protocol.control.law import ControlGains, GainsError
-    from protocol.control.scenario import ScenarioError, build_scenario
-    from protocol.crypto.errors import CryptoError
-    from protocol.crypto.params import get_preset
-    from runtime.process import install_stop_handlers
+
+
+def _start_edge(sup: Supervisor, launch: Launch, observer: Observer) -> None:
+    """The edge, ready when its liveliness token appears."""
+    a, f = launch.args, launch.files
+    edge_argv = [
+        *launch.py, "edge", *launch.bus, *launch.level,
+        "--workers", str(a.workers), "--pool", a.pool,
+        "--metrics-out", str(f.edge_metrics), "--signing-key", str(f.signing_key),
+    ]  # fmt: skip
+    sup.start(
+        launch.child(
+            "edge", edge_argv, ready=observer.edge_alive.is_set, ready_timeout_s=EDGE_READY_S
+        )
+    )
+
+
+def _agent_argv(launch: Launch, i: int) -> list[str]:
+    """Agent ``i``'s command line."""
+    a = launch.args
+    argv = [
+        *launch.py, "agent", "--id", str(i), *launch.common, *launch.level, *launch.rerun_flags,
+        "--preset", a.preset, "--mode", a.mode,
+        "--on-deadline", a.on_deadline, "--metrics-out", str(launch.files.agent_metrics[i]),
+        "--trust", str(launch.files.trust_file),
+    ]  # fmt: skip
+    argv += ["--seed", str(a.seed)]  # the graph of rigid:N; keys: the OS
+    if a.insecure_key_seed is not None:
+        argv += ["--insecure-key-seed", str(a.insecure_key_seed)]
+    if a.lockstep:
+        argv.append("--lockstep")
+    if a.deadline_ms is not None:
+        argv += ["--deadline-ms", str(a.deadline_ms)]
+    return argv
+
+
+def _start_agents(sup: Supervisor, launch: Launch, observer: Observer, n: int) -> None:
+    """The n agents at once, ready when each has registered and warmed up."""
+    for i in range(n):
+        spec = launch.child(f"agent{i + 1}", _agent_argv(launch, i), group="agents", may_exit=True)
+        sup.start(spec, wait=False)
+    sup.wait_ready(
+        lambda: observer.agents_ready(n),
+        AGENTS_READY_S,
+        f"{n} agents registered with the edge and warmed up",
+    )
+
+
+def _start_sim(sup: Supervisor, launch: Launch, observer: Observer) -> Child:
+    """The world, ready when its status appears (or it has already ended)."""
+    a = launch.args
+    sim_argv = [
+        *launch.py, "sim", *launch.common, *launch.rerun_flags, "--world", a.world,
+        "--duration", str(a.duration), "--seed", str(a.seed),
+        "--state-out", str(launch.files.state_path),
+    ]  # fmt: skip
+    if a.lockstep:
+        sim_argv.append("--lockstep")
+    sim = sup.start(launch.child("sim", sim_argv, may_exit=True), wait=False)
+    sup.wait_ready(
+        lambda: observer.sim_seen.is_set() or not sim.alive(),
+        SIM_READY_S,
+        "the world (heform sim)",
+    )
+    return sim
+
+
+def _wait_for_end(sup: Supervisor, args: argparse.Namespace, sim: Child, n: int) -> str:
+    """Wait until the world ends the run and the agents leave; the run's status."""
+    sup.say(
+        f"running {args.duration:g} {'simulated' if args.lockstep else 'wall'} seconds"
+        f" ({round(args.duration / args.ts)} steps)"
+    )
+    timeout = args.timeout
+    if timeout is None and not args.lockstep:
+        timeout = args.duration + 60.0
+    status = sup.wait_until(lambda: not sim.alive(), timeout)
+    if status == "done" and sim.returncode == 0:
+        sup.say("the world ended the run; waiting for the agents to leave")
+        if sup.wait_exit([f"agent{i + 1}" for i in range(n)], AGENTS_EXIT_S):
+            return "done"
+        return "agents-timeout"
+    if status == "done":
+        return "failed"
+    return status
+
+
+def _run_observed(sup: Supervisor, launch: Launch, session: zenoh.Session, n: int) -> str:
+    """Edge, agents and world, each waited for through an observer; the run's status."""
+    from heform.commands._up_observer import Observer
+
+    observer = Observer(session, launch.args.fleet)
+    try:
+        _start_edge(sup, launch, observer)
+        _start_agents(sup, launch, observer, n)
+        sim = _start_sim(sup, launch, observer)
+        return _wait_for_end(sup, launch.args, sim, n)
+    finally:
+        observer.close()
+
+
+def _supervise(
+    sup: Supervisor, launch: Launch, stop: threading.Event, n: int
+) -> tuple[Outcome, WebViewer | None]:
+    """Start everything in order, wait for the run to end, stop everything."""
     from runtime.rerun_sink import RerunModeError
     from runtime.zenoh_config import ZenohConfigError, ZenohOptions, open_session
 
-    try:
-        scenario = build_scenario(args.graph, args.mu, gains=ControlGains(ts=args.ts))
-        get_preset(args.preset)
-    except (GraphError, ScenarioError, GainsError, CryptoError) as exc:
-        print(f"heform up: error: {exc}", file=sys.stderr)
-        return EXIT_CONFIG
-    n = scenario.graph.n_agents
-    if args.insecure_key_seed is not None:
-        print(INSECURE_KEYS_WARNING.format(seed=args.insecure_key_seed), file=sys.stderr)
-    n_agents = n if args.agents is None else args.agents
-    if n_agents != n:
-        print(
-            f"heform up: error: --agents {n_agents} but graph {scenario.graph.name!r} has {n}"
-            " agents (one per robot)",
-            file=sys.stderr,
-        )
-        return EXIT_CONFIG
-    if args.trace_out is not None and not _writable(args.trace_out):
-        print(f"heform up: error: cannot write the trace to {args.trace_out}", file=sys.stderr)
-        return EXIT_CONFIG
-    if args.duration <= 0:
-        print("heform up: error: --duration must be positive", file=sys.stderr)
-        return EXIT_CONFIG
-    hostport = tcp_endpoint(args.listen)
-    if hostport is None:
-        print(f"heform up: error: --listen needs tcp/HOST:PORT, got {args.listen}", file=sys.stderr)
-        return EXIT_CONFIG
-    host, port = hostport
-    if port == 0:
-        port = free_port(host)
-    endpoint = f"tcp/{host}:{port}"
-    if port_accepting(host, port):
-        print(f"heform up: error: something already listens on {endpoint}", file=sys.stderr)
-        return EXIT_CONFIG
-
-    run_dir = args.run_dir or Path(tempfile.mkdtemp(prefix="heform-up-"))
-    run_dir.mkdir(parents=True, exist_ok=True)
-    keep_dir = args.run_dir is not None
-    stop = threading.Event()
-    install_stop_handlers(stop, log)
-    sup = Supervisor(stop=stop)
-    py = [sys.executable, "-m", "heform"]
-    connect = ["--connect", endpoint]
-    fleet = ["--fleet", args.fleet]
-    state_path = run_dir / "sim_state.json"
-    edge_metrics = run_dir / "edge_metrics.json"
-    agent_metrics = [run_dir / f"agent{i + 1}_metrics.json" for i in range(n)]
-    for p in (state_path, edge_metrics, *agent_metrics):
-        p.unlink(missing_ok=True)
-    files = RunFiles(
-        host, port, endpoint, run_dir, keep_dir, state_path, edge_metrics, agent_metrics
-    )
-    try:
-        _make_trust(files)
-    except (OSError, ValueError) as exc:
-        print(f"heform up: error: the edge's signing key: {exc}", file=sys.stderr)
-        return EXIT_CONFIG
-
-    def child(name: str, argv: list[str], **kw: Any) -> ChildSpec:
-        log_path = run_dir / f"{name}.log"
-        files.logs[name] = log_path
-        return ChildSpec(name=name, argv=argv, log_path=None if args.verbose else log_path, **kw)
-
-    level = ["--log-level", "INFO" if args.verbose else "WARNING"]
     started = time.monotonic()
     viewer = None
-    observer: Observer | None = None
     status = "failed"
-    codes: dict[str, int] = {}
     try:
-        rerun_flags, viewer = _rerun_children(args, sup)
-        sup.start(
-            child(
-                "router",
-                [*py, "router", "--listen", endpoint, *level],
-                ready=lambda: port_accepting(host, port),
-                ready_timeout_s=ROUTER_READY_S,
-            )
-        )
-        session = open_session(ZenohOptions(connect=(endpoint,)), "client", stop=stop)
+        launch.rerun_flags, viewer = _rerun_children(launch.args, sup)
+        _start_router(sup, launch)
+        session = open_session(ZenohOptions(connect=(launch.files.endpoint,)), "client", stop=stop)
         with session:
-            observer = Observer(session, args.fleet)
-            edge_argv = [
-                *py, "edge", *connect, *fleet, *level,
-                "--workers", str(args.workers), "--pool", args.pool,
-                "--metrics-out", str(edge_metrics), "--signing-key", str(files.signing_key),
-            ]  # fmt: skip
-            sup.start(
-                child(
-                    "edge",
-                    edge_argv,
-                    ready=observer.edge_alive.is_set,
-                    ready_timeout_s=EDGE_READY_S,
-                )
-            )
-            common = [
-                *connect, *fleet, "--graph", args.graph, "--ts", str(args.ts),
-                *[a for m in (args.mu or []) for a in ("--mu", m)],
-            ]  # fmt: skip
-            for i in range(n):
-                argv = [
-                    *py, "agent", "--id", str(i), *common, *level, *rerun_flags,
-                    "--preset", args.preset, "--mode", args.mode,
-                    "--on-deadline", args.on_deadline, "--metrics-out", str(agent_metrics[i]),
-                    "--trust", str(files.trust_file),
-                ]  # fmt: skip
-                argv += ["--seed", str(args.seed)]  # the graph of rigid:N; keys: the OS
-                if args.insecure_key_seed is not None:
-                    argv += ["--insecure-key-seed", str(args.insecure_key_seed)]
-                if args.lockstep:
-                    argv.append("--lockstep")
-                if args.deadline_ms is not None:
-                    argv += ["--deadline-ms", str(args.deadline_ms)]
-                sup.start(child(f"agent{i + 1}", argv, group="agents", may_exit=True), wait=False)
-            sup.wait_ready(
-                lambda: observer.agents_ready(n),
-                AGENTS_READY_S,
-                f"{n} agents registered with the edge and warmed up",
-            )
-            sim_argv = [
-                *py, "sim", *common, *rerun_flags, "--world", args.world,
-                "--duration", str(args.duration), "--seed", str(args.seed),
-                "--state-out", str(state_path),
-            ]  # fmt: skip
-            if args.lockstep:
-                sim_argv.append("--lockstep")
-            sim = sup.start(child("sim", sim_argv, may_exit=True), wait=False)
-            sup.wait_ready(
-                lambda: observer.sim_seen.is_set() or not sim.alive(),
-                SIM_READY_S,
-                "the world (heform sim)",
-            )
-            sup.say(
-                f"running {args.duration:g} {'simulated' if args.lockstep else 'wall'} seconds"
-                f" ({round(args.duration / args.ts)} steps)"
-            )
-            timeout = args.timeout
-            if timeout is None and not args.lockstep:
-                timeout = args.duration + 60.0
-            status = sup.wait_until(lambda: not sim.alive(), timeout)
-            if status == "done" and sim.returncode == 0:
-                sup.say("the world ended the run; waiting for the agents to leave")
-                if sup.wait_exit([f"agent{i + 1}" for i in range(n)], AGENTS_EXIT_S):
-                    status = "done"
-                else:
-                    status = "agents-timeout"
-            elif status == "done":
-                status = "failed"
-            observer.close()
-            observer = None
+            status = _run_observed(sup, launch, session, n)
     except SupervisorError as exc:
         sup.say(f"error: {exc}")
         status = "stopped" if stop.is_set() else "failed"
@@ -515,108 +404,85 @@ def run(args: argparse.Namespace) -> int:
         sup.say(f"error: {exc}")
         status = "failed"
     finally:
-        if observer is not None:
-            observer.close()
         failed = sup.failed()
         codes = sup.stop_all()
         wall = time.monotonic() - started
+    return Outcome(status, codes, failed, wall), viewer
+
+
+def run(args: argparse.Namespace) -> int:
+    """Start everything, wait for the run to end, stop everything, report."""
+    from runtime.process import install_stop_handlers
+
+    scenario = _load_scenario(args)
+    if scenario is None:
+        return EXIT_CONFIG
+    if args.insecure_key_seed is not None:
+        print(INSECURE_KEYS_WARNING.format(seed=args.insecure_key_seed), file=sys.stderr)
+    problem = _flags_problem(args, scenario)
+    if problem is not None:
+        return _error(problem)
+    address = _router_address(args)
+    if isinstance(address, str):
+        return _error(address)
+    run_dir = args.run_dir or Path(tempfile.mkdtemp(prefix="heform-up-"))
+    run_dir.mkdir(parents=True, exist_ok=True)
+    stop = threading.Event()
+    install_stop_handlers(stop, log)
+    sup = Supervisor(stop=stop)
+    n = scenario.graph.n_agents
+    files = run_files(*address, run_dir, args.run_dir is not None, n)
     try:
-        return _finish(args, sup, scenario, files, (status, codes, failed, wall), viewer)
+        make_trust(files)
+    except (OSError, ValueError) as exc:
+        return _error(f"the edge's signing key: {exc}")
+    outcome, viewer = _supervise(sup, Launch(args, files), stop, n)
+    try:
+        return _finish(args, sup, scenario, files, outcome, viewer)
     finally:
         if viewer is not None:
             viewer.stop()
 
 
-@dataclass
-class RunFiles:
-    """Where one run keeps its endpoint, logs, metrics and state."""
-
-    host: str
-    port: int
-    endpoint: str
-    run_dir: Path
-    keep_dir: bool
-    state_path: Path
-    edge_metrics: Path
-    agent_metrics: list[Path]
-    logs: dict[str, Path] = field(default_factory=dict)
-
-    @property
-    def signing_key(self) -> Path:
-        """The edge's reply-signing key (secret, 0600)."""
-        return self.run_dir / "edge-signing.key"
-
-    @property
-    def trust_file(self) -> Path:
-        """The agents' trust file: the edge's public key."""
-        return self.run_dir / "trusted-edges.txt"
+# -- after the run -----------------------------------------------------------------------------
 
 
-def _make_trust(files: RunFiles) -> None:
-    """The edge's signing key (kept if the run dir has one) and the agents' trust file."""
-    from agent_client.trust import write_trust_file
-    from edge_server.signing import load_or_create_signing_key
-    from protocol.auth import format_public_key
+def _report_failure(sup: Supervisor, files: RunFiles, outcome: Outcome) -> int:
+    """Say how the run failed, show the failed children's last log lines; the exit code."""
+    bad = {k: v for k, v in outcome.codes.items() if v != 0}
+    failed = outcome.failed
+    if failed is not None:
+        sup.say(f"{failed.name} exited with code {failed.returncode}")
+    sup.say(f"run {outcome.status}; exit codes {outcome.codes}")
+    for name, path in files.logs.items():
+        if name in bad or (failed is not None and name == failed.name):
+            print(f"--- last lines of {name} ({path}):\n{tail(path)}", file=sys.stderr)
+    if not files.keep_dir:
+        sup.say(f"logs kept in {files.run_dir}")
+    return EXIT_INTERRUPTED if outcome.status == "stopped" else EXIT_FAILED
 
-    signer = load_or_create_signing_key(files.signing_key)
-    write_trust_file(files.trust_file, [format_public_key(signer.public_key)])
+
+def _hold_viewer(sup: Supervisor, viewer: WebViewer | None) -> None:
+    """Interactive: the run is over but the viewer holds it; keep it up until Ctrl-C."""
+    if viewer is not None and sys.stdin.isatty() and not sup.stop_event.is_set():
+        sup.say(f"rerun web viewer still at {viewer.url} — Ctrl-C to quit")
+        sup.stop_event.wait()
 
 
 def _finish(
     args: argparse.Namespace,
-    sup: Any,
-    scenario: Any,
+    sup: Supervisor,
+    scenario: Scenario,
     files: RunFiles,
-    outcome: tuple[str, dict[str, int], Any, float],
-    viewer: Any,
+    outcome: Outcome,
+    viewer: WebViewer | None,
 ) -> int:
     """Check how the run ended, aggregate and print its metrics; the exit code."""
-    from heform.supervisor import port_accepting, read_json
-    from protocol.crypto.params import get_preset
-
-    status, codes, failed, wall = outcome
-    host, port, endpoint, run_dir = files.host, files.port, files.endpoint, files.run_dir
-    if port_accepting(host, port):
-        sup.say(f"warning: something still listens on {endpoint}")
-    bad = {k: v for k, v in codes.items() if v != 0}
-    if status != "done" or bad:
-        if failed is not None:
-            sup.say(f"{failed.name} exited with code {failed.returncode}")
-        sup.say(f"run {status}; exit codes {codes}")
-        for name, path in files.logs.items():
-            if name in bad or (failed is not None and name == failed.name):
-                print(f"--- last lines of {name} ({path}):\n{_tail(path)}", file=sys.stderr)
-        if not files.keep_dir:
-            sup.say(f"logs kept in {run_dir}")
-        return EXIT_INTERRUPTED if status == "stopped" else EXIT_FAILED
-
-    state = read_json(files.state_path)
-    agents = [read_json(p) for p in files.agent_metrics]
-    out = aggregate(state, agents, scenario.graph.edge_labels)
-    params = get_preset(args.preset)
-    out.update(
-        {
-            "graph": scenario.graph.name,
-            "preset": args.preset,
-            "security_bits": round(params.security.bits, 1),
-            "security_bits_he_standard_model": round(params.security.bits_he_standard, 1),
-            "demonstration": params.demonstration or params.security.bits < 64,
-            "security_note": params.security_note,
-            "insecure_key_seed": args.insecure_key_seed,
-            "mode": args.mode,
-            "world": args.world,
-            "lockstep": args.lockstep,
-            "ts": args.ts,
-            "duration_s": args.duration,
-            "wall_time_s": wall,
-            "endpoint": endpoint,
-            "exit_codes": codes,
-            "edge": read_json(files.edge_metrics),
-            "agents": [None if a is None else _agent_brief(a) for a in agents],
-            "sim": None if state is None else {k: state.get(k) for k in SIM_STATE_KEYS},
-            "cpu_s": _cpu_by_role(read_json(files.edge_metrics), agents, state),
-        }
-    )
+    if port_accepting(files.host, files.port):
+        sup.say(f"warning: something still listens on {files.endpoint}")
+    if outcome.status != "done" or any(v != 0 for v in outcome.codes.values()):
+        return _report_failure(sup, files, outcome)
+    out, state, agents = run_report(args, scenario, files, outcome.codes, outcome.wall)
     if args.trace_out is not None:
         trace = merge_trace(state, agents, scenario.graph.edge_labels, args.ts)
         args.trace_out.write_text(json.dumps(trace))
@@ -624,13 +490,10 @@ def _finish(
     if args.json:
         print(json.dumps(out, sort_keys=True))
     else:
-        _print_table(out)
-    if viewer is not None and sys.stdin.isatty() and not sup.stop_event.is_set():
-        # Interactive: the run is over but the viewer holds it; keep it up until Ctrl-C.
-        sup.say(f"rerun web viewer still at {viewer.url} — Ctrl-C to quit")
-        sup.stop_event.wait()
+        print_table(out)
+    _hold_viewer(sup, viewer)
     if files.keep_dir:
-        sup.say(f"logs, metrics and state in {run_dir}")
+        sup.say(f"logs, metrics and state in {files.run_dir}")
     else:
-        shutil.rmtree(run_dir, ignore_errors=True)
+        shutil.rmtree(files.run_dir, ignore_errors=True)
     return 0
