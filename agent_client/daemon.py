@@ -61,7 +61,7 @@ from runtime.stats import percentile
 if TYPE_CHECKING:
     import zenoh
 
-    from runtime.rerun_sink import RerunSink
+    from runtime.observer import AgentObserver
 
 log = logging.getLogger("heform.agent")
 
@@ -128,7 +128,7 @@ class AgentDaemon:
         config: AgentConfig,
         *,
         stop: threading.Event | None = None,
-        rerun: RerunSink | None = None,
+        rerun: AgentObserver | None = None,
     ) -> None:
         self.session = session
         self.config = config

@@ -61,7 +61,7 @@ from sim.world import PymunkWorld
 if TYPE_CHECKING:
     import zenoh
 
-    from runtime.rerun_sink import RerunSink
+    from runtime.observer import WorldObserver
     from runtime.zenoh_config import ZenohOptions
 
 __all__ = [
@@ -283,7 +283,7 @@ class SimProcess:
         config: SimConfig,
         zenoh_options: ZenohOptions,
         *,
-        rerun: RerunSink | None = None,
+        rerun: WorldObserver | None = None,
         stop: threading.Event | None = None,
     ) -> None:
         """Build the scenario and world; the session opens in run()."""
@@ -302,7 +302,7 @@ class SimProcess:
         self._vis_lidar: Lidar | None = None
         self.attach_rerun(rerun)
 
-    def attach_rerun(self, sink: RerunSink | None) -> None:
+    def attach_rerun(self, sink: WorldObserver | None) -> None:
         """Log the world to ``sink`` (None or a disabled sink: log nothing)."""
         self.rerun = sink
         self._vis_lidar = None
