@@ -20,27 +20,25 @@ from pathlib import Path
 from typing import Any, Final
 
 import pytest
+import zenoh
+from live_fleet import assert_converged, fleet_dir, wait_until
+from test_forged_replies import forged_result
 
-zenoh = pytest.importorskip("zenoh")
-
-from live_fleet import assert_converged, fleet_dir, wait_until  # noqa: E402
-from test_forged_replies import forged_result  # noqa: E402
-
-from agent_client.encrypted import EncryptedAgent  # noqa: E402
-from agent_client.trust import write_trust_file  # noqa: E402
-from edge_server.signing import create_signing_key  # noqa: E402
-from heform.supervisor import free_port, port_accepting  # noqa: E402
-from protocol import keys as K  # noqa: E402
-from protocol import sim_messages as S  # noqa: E402
-from protocol.auth import format_public_key  # noqa: E402
-from protocol.codec import decode, encode  # noqa: E402
-from protocol.control.scenario import paper_scenario  # noqa: E402
-from protocol.convert import eval_keys_to_wire, inputs_to_wire  # noqa: E402
-from protocol.crypto.params import get_preset  # noqa: E402
-from protocol.crypto.rng import CryptoRng  # noqa: E402
-from protocol.messages import ErrorMessage, StepRequest, key_set_id  # noqa: E402
-from runtime.zenoh_config import ZenohConfigError, ZenohOptions, open_session  # noqa: E402
-from sim.runner import make_world  # noqa: E402
+from agent_client.encrypted import EncryptedAgent
+from agent_client.trust import write_trust_file
+from edge_server.signing import create_signing_key
+from heform.supervisor import free_port, port_accepting
+from protocol import keys as K
+from protocol import sim_messages as S
+from protocol.auth import format_public_key
+from protocol.codec import decode, encode
+from protocol.control.scenario import paper_scenario
+from protocol.convert import eval_keys_to_wire, inputs_to_wire
+from protocol.crypto.params import get_preset
+from protocol.crypto.rng import CryptoRng
+from protocol.messages import ErrorMessage, StepRequest, key_set_id
+from runtime.zenoh_config import ZenohConfigError, ZenohOptions, open_session
+from sim.runner import make_world
 
 TLS_ACL: Final[Path] = Path(__file__).resolve().parent.parent / "deploy" / "tls-acl"
 FLEET: Final[str] = "default"  # the example ACL names fleet "default"

@@ -16,40 +16,39 @@ from typing import Any, Final
 
 import numpy as np
 import pytest
+import zenoh
 
-zenoh = pytest.importorskip("zenoh")
-
-from agent_client.config import AgentConfig, agent_rng, auto_pool_capacity  # noqa: E402
-from agent_client.daemon import AgentDaemon, run_agent  # noqa: E402
-from agent_client.encrypted import EncryptedAgent  # noqa: E402
-from agent_client.keyfile import (  # noqa: E402
+from agent_client.config import AgentConfig, agent_rng, auto_pool_capacity
+from agent_client.daemon import AgentDaemon, run_agent
+from agent_client.encrypted import EncryptedAgent
+from agent_client.keyfile import (
     KeyFileError,
     KeyThenFreshRng,
     load_or_create,
     read_seed,
 )
-from agent_client.sim_link import SimLink  # noqa: E402
-from agent_client.trust import write_trust_file  # noqa: E402
-from edge_server.signing import create_signing_key  # noqa: E402
-from heform.inprocess import EncryptedController  # noqa: E402
-from heform.supervisor import free_port, port_accepting, wait_for  # noqa: E402
-from protocol import keys as K  # noqa: E402
-from protocol import sim_messages as S  # noqa: E402
-from protocol.auth import EdgeSigner, format_public_key  # noqa: E402
-from protocol.codec import decode, encode  # noqa: E402
-from protocol.control.scenario import paper_scenario  # noqa: E402
-from protocol.convert import eval_keys_to_wire  # noqa: E402
-from protocol.crypto.params import get_preset  # noqa: E402
-from protocol.crypto.rng import CryptoRng  # noqa: E402
-from protocol.messages import (  # noqa: E402
+from agent_client.sim_link import SimLink
+from agent_client.trust import write_trust_file
+from edge_server.signing import create_signing_key
+from heform.inprocess import EncryptedController
+from heform.supervisor import free_port, port_accepting, wait_for
+from protocol import keys as K
+from protocol import sim_messages as S
+from protocol.auth import EdgeSigner, format_public_key
+from protocol.codec import decode, encode
+from protocol.control.scenario import paper_scenario
+from protocol.convert import eval_keys_to_wire
+from protocol.crypto.params import get_preset
+from protocol.crypto.rng import CryptoRng
+from protocol.messages import (
     ErrorMessage,
     Register,
     RegisterAck,
     StepResult,
     key_set_id,
 )
-from runtime.zenoh_config import ZenohOptions, open_session  # noqa: E402
-from sim.runner import make_world  # noqa: E402
+from runtime.zenoh_config import ZenohOptions, open_session
+from sim.runner import make_world
 
 PY = [sys.executable, "-m", "heform"]
 READY_S = 30.0

@@ -12,11 +12,10 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pytest
+import zenoh
 
-zenoh = pytest.importorskip("zenoh")
-
-from heform.supervisor import free_port, port_accepting, wait_for  # noqa: E402
-from runtime.zenoh_config import ZenohConfigError, ZenohOptions, build_config, open_session  # noqa: E402
+from heform.supervisor import free_port, port_accepting, wait_for
+from runtime.zenoh_config import ZenohConfigError, ZenohOptions, build_config, open_session
 
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
 TLS_ACL = DEPLOY / "tls-acl"

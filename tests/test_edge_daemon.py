@@ -16,29 +16,28 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 
-zenoh = pytest.importorskip("zenoh")
-
-from agent_client.config import AgentConfig  # noqa: E402
-from agent_client.daemon import AgentDaemon  # noqa: E402
-from agent_client.edge_client import EdgeClient  # noqa: E402
-from agent_client.encrypted import EncryptedAgent  # noqa: E402
-from edge_server.signing import create_signing_key, load_signing_key  # noqa: E402
-from heform.supervisor import free_port, port_accepting, wait_for  # noqa: E402
-from protocol import keys as K  # noqa: E402
-from protocol.auth import EdgeSigner  # noqa: E402
-from protocol.codec import decode, encode  # noqa: E402
-from protocol.control.scenario import paper_scenario  # noqa: E402
-from protocol.convert import (  # noqa: E402
+from agent_client.config import AgentConfig
+from agent_client.daemon import AgentDaemon
+from agent_client.edge_client import EdgeClient
+from agent_client.encrypted import EncryptedAgent
+from edge_server.signing import create_signing_key, load_signing_key
+from heform.supervisor import free_port, port_accepting, wait_for
+from protocol import keys as K
+from protocol.auth import EdgeSigner
+from protocol.codec import decode, encode
+from protocol.control.scenario import paper_scenario
+from protocol.convert import (
     eval_keys_to_wire,
     inputs_to_wire,
     outputs_from_wire,
     outputs_to_wire,
 )
-from protocol.crypto.params import get_preset  # noqa: E402
-from protocol.crypto.rng import CryptoRng  # noqa: E402
-from protocol.evaluate import evaluate_step  # noqa: E402
-from protocol.messages import (  # noqa: E402
+from protocol.crypto.params import get_preset
+from protocol.crypto.rng import CryptoRng
+from protocol.evaluate import evaluate_step
+from protocol.messages import (
     EdgeSpec,
     EdgeStatus,
     ErrorCode,
@@ -48,8 +47,8 @@ from protocol.messages import (  # noqa: E402
     StepResult,
     key_set_id,
 )
-from runtime.zenoh_config import ZenohOptions, open_session  # noqa: E402
-from sim.runner import make_world  # noqa: E402
+from runtime.zenoh_config import ZenohOptions, open_session
+from sim.runner import make_world
 
 PY = [sys.executable, "-m", "heform"]
 FLEET = "test"

@@ -17,6 +17,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+import zenoh
 
 from edge_server.limits import AgentRateLimiter
 from protocol.messages import MAX_AGENT_ID
@@ -130,7 +131,6 @@ def test_the_edge_flags_reach_the_config() -> None:
 
 # -- live: one agent floods, another keeps stepping --------------------------------------------
 
-zenoh = pytest.importorskip("zenoh")
 
 from agent_client.edge_client import EdgeClient  # noqa: E402
 from agent_client.encrypted import EncryptedAgent  # noqa: E402

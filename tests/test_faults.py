@@ -17,9 +17,6 @@ from typing import Any, Final
 
 import msgpack
 import pytest
-
-pytest.importorskip("zenoh")
-
 from live_fleet import Fleet, assert_converged, fleet_dir, wait_until
 
 from edge_server.replicas import (

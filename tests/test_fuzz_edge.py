@@ -24,22 +24,19 @@ from pathlib import Path
 from typing import Any, Final
 
 import msgpack
-import pytest
+import zenoh
+from live_fleet import Fleet, assert_converged, baseline, fleet_dir
 
-zenoh = pytest.importorskip("zenoh")
-
-from live_fleet import Fleet, assert_converged, baseline, fleet_dir  # noqa: E402
-
-from agent_client.encrypted import EncryptedAgent  # noqa: E402
-from edge_server.limits import EDGE_RX_MAX_MESSAGE_BYTES  # noqa: E402
-from edge_server.replicas import peek_seq  # noqa: E402
-from protocol import keys as K  # noqa: E402
-from protocol.codec import decode, encode  # noqa: E402
-from protocol.control.scenario import paper_scenario  # noqa: E402
-from protocol.convert import eval_keys_to_wire, inputs_to_wire  # noqa: E402
-from protocol.crypto.params import get_preset  # noqa: E402
-from protocol.crypto.rng import CryptoRng  # noqa: E402
-from protocol.messages import (  # noqa: E402
+from agent_client.encrypted import EncryptedAgent
+from edge_server.limits import EDGE_RX_MAX_MESSAGE_BYTES
+from edge_server.replicas import peek_seq
+from protocol import keys as K
+from protocol.codec import decode, encode
+from protocol.control.scenario import paper_scenario
+from protocol.convert import eval_keys_to_wire, inputs_to_wire
+from protocol.crypto.params import get_preset
+from protocol.crypto.rng import CryptoRng
+from protocol.messages import (
     EdgeSpec,
     EdgeStatus,
     ErrorMessage,
@@ -49,8 +46,8 @@ from protocol.messages import (  # noqa: E402
     StepResult,
     key_set_id,
 )
-from protocol.wire import ProtocolError  # noqa: E402
-from sim.runner import make_world  # noqa: E402
+from protocol.wire import ProtocolError
+from sim.runner import make_world
 
 FLEET: Final[str] = "default"
 MIN_MESSAGES: Final[int] = 10_000

@@ -96,7 +96,6 @@ def test_no_faults_means_the_plain_publisher() -> None:
 
 def test_ten_percent_loss_in_lockstep_still_converges(tmp_path: Path) -> None:
     """Drop 10 % of steps (and delay the rest 0-20 ms): every drop is one missed deadline."""
-    pytest.importorskip("zenoh")
     from live_fleet import assert_converged, baseline, fleet_dir
 
     base = baseline()
@@ -142,7 +141,6 @@ def test_ten_percent_loss_in_lockstep_still_converges(tmp_path: Path) -> None:
 
 def test_ten_percent_loss_in_real_time_still_converges(tmp_path: Path) -> None:
     """Ts = 0.1 s on the wall clock for 30 s with 10 % of steps lost."""
-    pytest.importorskip("zenoh")
     from live_fleet import assert_converged, fleet_dir
 
     with fleet_dir(tmp_path) as f:

@@ -144,7 +144,6 @@ def test_formation_across_namespaced_hosts(tmp_path: Path) -> None:
     reason = _netns_unavailable()
     if reason is not None:
         pytest.skip(reason)
-    pytest.importorskip("zenoh")
     from live_fleet import PY, Fleet, assert_converged, baseline, wait_until
 
     base = baseline()

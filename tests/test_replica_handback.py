@@ -18,9 +18,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import msgpack
-import pytest
-
-pytest.importorskip("zenoh")
 
 from edge_server.replicas import HANDOVER_GRACE, HANDOVER_TEXT, ReplicaSet, rendezvous_owner
 from protocol.wire import ErrorCode, ProtocolError

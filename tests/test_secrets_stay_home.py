@@ -27,26 +27,23 @@ from pathlib import Path
 from typing import Any, Final
 
 import numpy as np
-import pytest
+import zenoh
+from live_fleet import assert_converged, fleet_dir
 
-zenoh = pytest.importorskip("zenoh")
-
-from live_fleet import assert_converged, fleet_dir  # noqa: E402
-
-from agent_client.encrypted import EncryptedAgent  # noqa: E402
-from agent_client.keyfile import KeyThenFreshRng, read_seed  # noqa: E402
-from protocol import keys as K  # noqa: E402
-from protocol import sim_messages as S  # noqa: E402
-from protocol.auth import ATTACHMENT_BYTES  # noqa: E402
-from protocol.codec import decode  # noqa: E402
-from protocol.control.encoding import Encoding  # noqa: E402
-from protocol.control.quantizers import quantize_log  # noqa: E402
-from protocol.control.scenario import build_scenario  # noqa: E402
-from protocol.convert import eval_keys_to_wire  # noqa: E402
-from protocol.crypto.params import get_preset  # noqa: E402
-from protocol.messages import key_set_id  # noqa: E402
-from protocol.wire import CiphertextBlock, WireModel  # noqa: E402
-from runtime.zenoh_config import ZenohOptions, open_session  # noqa: E402
+from agent_client.encrypted import EncryptedAgent
+from agent_client.keyfile import KeyThenFreshRng, read_seed
+from protocol import keys as K
+from protocol import sim_messages as S
+from protocol.auth import ATTACHMENT_BYTES
+from protocol.codec import decode
+from protocol.control.encoding import Encoding
+from protocol.control.quantizers import quantize_log
+from protocol.control.scenario import build_scenario
+from protocol.convert import eval_keys_to_wire
+from protocol.crypto.params import get_preset
+from protocol.messages import key_set_id
+from protocol.wire import CiphertextBlock, WireModel
+from runtime.zenoh_config import ZenohOptions, open_session
 
 FLEET: Final[str] = "default"
 PRESET: Final[str] = "paper"

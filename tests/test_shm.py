@@ -12,12 +12,11 @@ from contextlib import contextmanager, suppress
 from typing import Any
 
 import pytest
+import zenoh
 
-zenoh = pytest.importorskip("zenoh")
-
-from agent_client.shm import SHM_MIN_BYTES, ShmPublisher, ShmPutter  # noqa: E402
-from heform.supervisor import free_port, port_accepting, wait_for  # noqa: E402
-from runtime.zenoh_config import ZenohOptions, open_session  # noqa: E402
+from agent_client.shm import SHM_MIN_BYTES, ShmPublisher, ShmPutter
+from heform.supervisor import free_port, port_accepting, wait_for
+from runtime.zenoh_config import ZenohOptions, open_session
 
 PY = [sys.executable, "-m", "heform"]
 KEY = "heform-test/shm"

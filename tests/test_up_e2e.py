@@ -13,8 +13,6 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("zenoh")
-
 from heform.supervisor import DEFAULT_GRACE_S, free_port, port_accepting
 
 PY = [sys.executable, "-m", "heform"]

@@ -9,11 +9,10 @@ from pathlib import Path
 from typing import Final
 
 import pytest
+import zenoh
 
-zenoh = pytest.importorskip("zenoh")
-
-from heform.supervisor import free_port  # noqa: E402
-from runtime.zenoh_config import (  # noqa: E402
+from heform.supervisor import free_port
+from runtime.zenoh_config import (
     DEFAULT_ENDPOINT,
     ZenohConfigError,
     ZenohOptions,
