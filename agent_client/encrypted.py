@@ -12,18 +12,19 @@ import logging
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Final, Literal
+from typing import Any, Final, Literal
 
 import numpy as np
 import numpy.typing as npt
 
 from protocol.control.dataflow import EdgeInput, EdgeOutput, EstimatorInput, EvalKeys
-from protocol.control.encoding import Encoding
+from protocol.control.encoding import AnyParams, Encoding, noise_scale
 from protocol.control.law import AgentLaw, AgentMeasurement
 from protocol.control.quantizers import QuantizerError, quantize_log, quantize_uniform
 from protocol.crypto.lwe import Ciphertext, Enc2Ciphertext
-from protocol.crypto.params import ParamSet
 from protocol.crypto.pool import ZeroPool
+from protocol.crypto.rlwe.params import RingParamSet
+from protocol.crypto.rlwe.secret import RgswPool, RingSecretContext
 from protocol.crypto.rng import CryptoRng
 from protocol.crypto.secret import SecretContext
 
@@ -119,7 +120,7 @@ class EncryptedAgent:
     def __init__(
         self,
         law: AgentLaw,
-        params: ParamSet,
+        params: AnyParams,
         *,
         encoding: Encoding | None = None,
         mode: StateMode = "evolve",
@@ -137,10 +138,14 @@ class EncryptedAgent:
         self.mode: StateMode = mode
         self.estimator = estimator
         self.verify = verify
-        self.ctx = SecretContext(params)
+        # The family's secret side behind one interface (docs/crypto.md §7.8): the LWE
+        # SecretContext, or the ring family's RingSecretContext (RLWE/RGSW batches).
+        self.ctx: Any = (
+            RingSecretContext(params) if isinstance(params, RingParamSet) else SecretContext(params)
+        )
         self._rng = rng or CryptoRng()
         self._sk = self.ctx.keygen(self._rng)
-        self.pool: ZeroPool | None = None
+        self.pool: ZeroPool | RgswPool | None = None
         gains, enc = law.gains, self.encoding
         c1_bar, self._s_c1 = quantize_log(np.array([gains.c1]), enc.sp_gain)
         c2_bar, self._s_c2 = quantize_log(np.array([gains.c2]), enc.sp_gain)
@@ -158,7 +163,7 @@ class EncryptedAgent:
         }
         self._xi_int: dict[int, int] = dict.fromkeys(law.estimating_edges, 0)
         self._mu_hat: dict[int, float] = dict.fromkeys(law.estimating_edges, 0.0)
-        self.noise_watch = NoiseWatch(budget=params.L // 2)
+        self.noise_watch = NoiseWatch(budget=noise_scale(params) // 2)
         # Worst-case |noise| of each checked result: anything beyond it was not computed by
         # the law on our ciphertexts. _xi_noise_max bounds the state ciphertext we hold (sent
         # back in evolve mode): one step's worst more per accepted step.
@@ -185,6 +190,10 @@ class EncryptedAgent:
         """
         if self.pool is not None:
             raise RuntimeError("the agent's zero pool is already running")
+        if isinstance(self.params, RingParamSet):
+            # one RGSW of zero per Enc2, filled by the pool's daemon thread
+            self.pool = RgswPool(self._sk, capacity=capacity, rng=self._rng.spawn("pool"))
+            return
         self.pool = ZeroPool(
             self.ctx,
             self._sk,
@@ -279,22 +288,20 @@ class EncryptedAgent:
         encs = self.ctx.enc(self._sk, enc_msgs, self._rng).data if pending else None
         for k, (label, e_at, est_at, edge) in enumerate(pending):
             assert both is not None and encs is not None
-            e_ct = Ciphertext(self.params, encs[e_at])
+            e_ct = self.ctx.ciphertext(encs[e_at])
             est_in: EstimatorInput | None = None
             if est_at is not None:
                 y_at, xi_at = est_at
                 est_in = EstimatorInput(
-                    y=Ciphertext(self.params, encs[y_at]),
-                    mu=Ciphertext(self.params, encs[y_at + 1]),
-                    xi=(
-                        self._xi_ct[edge] if xi_at is None else Ciphertext(self.params, encs[xi_at])
-                    ),
+                    y=self.ctx.ciphertext(encs[y_at]),
+                    mu=self.ctx.ciphertext(encs[y_at + 1]),
+                    xi=(self._xi_ct[edge] if xi_at is None else self.ctx.ciphertext(encs[xi_at])),
                 )
             inputs.append(
                 EdgeInput(
                     edge=label,
-                    z=Enc2Ciphertext(self.params, both[3 * k : 3 * k + 2]),
-                    z_inv=Enc2Ciphertext(self.params, both[3 * k + 2]),
+                    z=self.ctx.enc2_ciphertext(both[3 * k : 3 * k + 2]),
+                    z_inv=self.ctx.enc2_ciphertext(both[3 * k + 2]),
                     e=e_ct,
                     estimator=est_in,
                 )
@@ -358,7 +365,7 @@ class EncryptedAgent:
         ``verify`` (the plaintext products: cheap here, but the edge's work done twice).
         """
         failed: list[tuple[str, str]] = []
-        half_l = self.params.L // 2
+        half_l = noise_scale(self.params) // 2
         enc = self.encoding
         at = 0
         for pe in private.edges:
@@ -395,7 +402,7 @@ class EncryptedAgent:
         for c in parts:
             extra = c.data.ndim - len(c.shape)
             flat.append(c.data.reshape((-1, *c.data.shape[c.data.ndim - extra :])))
-        both = Ciphertext(self.params, flat[0] if len(flat) == 1 else np.concatenate(flat))
+        both = self.ctx.ciphertext(flat[0] if len(flat) == 1 else np.concatenate(flat))
         m, e = self.ctx.dec_with_noise(self._sk, both)
         return m.reshape(-1), e.reshape(-1)
 

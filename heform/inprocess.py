@@ -12,23 +12,32 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
 from agent_client.encrypted import EncryptedAgent, ResultRejected, StateMode
 from protocol.control.dataflow import EdgeInput, EdgeOutput, EvalKeys
-from protocol.control.encoding import Encoding
+from protocol.control.encoding import AnyParams, Encoding, noise_scale
 from protocol.control.law import AgentMeasurement
-from protocol.crypto.lwe import Context
-from protocol.crypto.params import ParamSet, get_preset
+from protocol.crypto.params import get_preset
+from protocol.crypto.rlwe.params import get_ring_preset, is_ring_preset
 from protocol.crypto.rng import CryptoRng
 from protocol.evaluate import evaluate_step
 
 log = logging.getLogger("heform.agent")
 
 
-Evaluator = Callable[[Context, EvalKeys, Sequence[EdgeInput]], list[EdgeOutput]]
+#: the edge as a function of (the agent's public context, its evaluation keys, the step's inputs)
+Evaluator = Callable[[Any, EvalKeys, Sequence[EdgeInput]], list[EdgeOutput]]
+
+
+def resolve_params(preset: str | AnyParams) -> AnyParams:
+    """A parameter set of either family from a preset name (``rlwe-…`` names the ring family)."""
+    if not isinstance(preset, str):
+        return preset
+    return get_ring_preset(preset) if is_ring_preset(preset) else get_preset(preset)
 
 
 class EncryptedController:
@@ -42,14 +51,14 @@ class EncryptedController:
     def __init__(
         self,
         scenario: object,
-        preset: str | ParamSet = "paper",
+        preset: str | AnyParams = "paper",
         mode: StateMode = "evolve",
         key_seed: int | None = None,
         *,
         encoding: Encoding | None = None,
         evaluator: Evaluator = evaluate_step,
     ) -> None:
-        params = get_preset(preset) if isinstance(preset, str) else preset
+        params = resolve_params(preset)
         log.warning("parameter set %s: %s", params.name, params.security_note)
         # Keys from the OS unless a test asks for a public seed: decryptions are exact, so the
         # run's integers (and every figure) are the same whatever the keys.
@@ -103,7 +112,7 @@ class EncryptedController:
         predicted = [p for p in predicted if p is not None]
         return {
             "noise_bits_used_max": max(a.noise_bits_used_max for a in self.agents),
-            "noise_bits_budget": math.log2(self.params.L / 2),
+            "noise_bits_budget": math.log2(noise_scale(self.params) / 2),
             "decrypt_errors": sum(a.decrypt_errors for a in self.agents),
             "rejected_results": sum(a.rejected_results for a in self.agents),
             "noise_growth_per_step": max((w.growth_per_step() for w in watches), default=0.0),

@@ -7,21 +7,30 @@ Cost is dominated by reading the agent's per-step Enc2 matrices (at N=120 on the
 modulus each is 3025 × 121 entries), so each is read exactly once: z̃_k multiplies ē_k and
 μ̄_k together, and each component of z_k multiplies both products. The evaluation keys live
 for the session, so their packed ×_C form is built once and cached on them.
+
+The function is family-generic: ``ctx`` is the LWE :class:`protocol.crypto.lwe.Context` or the
+ring family's :class:`protocol.crypto.rlwe.batch.RingContext`; both give the same operations
+(``mult_many``, ``add``, ``prepare_multiplier``) and constructors (``ciphertext``,
+``enc2_ciphertext``) over the same message shapes (docs/crypto.md §7.8).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from protocol.control.dataflow import EdgeInput, EdgeOutput, EvalKeys
 from protocol.crypto.errors import CiphertextShapeError
-from protocol.crypto.lwe import Ciphertext, Context, Enc2Ciphertext
+from protocol.crypto.lwe import Context
+
+if TYPE_CHECKING:  # the edge loads the ring kernels (numba) only when it runs that family
+    from protocol.crypto.rlwe.batch import RingContext
 
 
-def _stack(ctx: Context, cts: Sequence[Ciphertext]) -> Ciphertext:
-    return Ciphertext(ctx.params, np.stack([c.data for c in cts]))
+def _stack(ctx: Any, cts: Sequence[Any]) -> Any:
+    return ctx.ciphertext(np.stack([c.data for c in cts]))
 
 
 def _check_shapes(e: EdgeInput) -> None:
@@ -37,7 +46,7 @@ def _check_shapes(e: EdgeInput) -> None:
             )
 
 
-def _edge_products(ctx: Context, edges: Sequence[EdgeInput]) -> list[Ciphertext]:
+def _edge_products(ctx: Any, edges: Sequence[EdgeInput]) -> list[Any]:
     """z̄ ×_C (z̃̄ ×_C [ē, μ̄]) per edge: shape (P, 2), P = 2 on an estimating edge, else 1.
 
     Each stage runs as one batch over all edges (Context.mult_many): the products are those
@@ -49,19 +58,27 @@ def _edge_products(ctx: Context, edges: Sequence[EdgeInput]) -> list[Ciphertext]
     ]
     ts = ctx.mult_many(inner)  # (P,) per edge
     outer = [
-        (Enc2Ciphertext(ctx.params, e.z.data[c]), t)
+        (ctx.enc2_ciphertext(e.z.data[c]), t)
         for e, t in zip(edges, ts, strict=True)
         for c in (0, 1)
     ]
     parts = ctx.mult_many(outer)
     return [
-        Ciphertext(ctx.params, np.stack([parts[2 * k].data, parts[2 * k + 1].data], axis=1))
+        ctx.ciphertext(np.stack([parts[2 * k].data, parts[2 * k + 1].data], axis=1))
         for k in range(len(edges))
     ]
 
 
-def evaluate_step(ctx: Context, keys: EvalKeys, edges: Sequence[EdgeInput]) -> list[EdgeOutput]:
+def evaluate_step(
+    ctx: Context | RingContext, keys: EvalKeys, edges: Sequence[EdgeInput]
+) -> list[EdgeOutput]:
     """Every edge's gradient term, and on estimating edges compensation and ξ̄̄(t+1)."""
+    return _evaluate(ctx, keys, edges)
+
+
+def _evaluate(ctx: Any, keys: EvalKeys, edges: Sequence[EdgeInput]) -> list[EdgeOutput]:
+    # ctx is either family's context (checked by its own operations): typed Any here, since
+    # each family's operations accept only that family's ciphertexts
     if not edges:
         return []
     for e in edges:
@@ -69,11 +86,11 @@ def evaluate_step(ctx: Context, keys: EvalKeys, edges: Sequence[EdgeInput]) -> l
     for k in (keys.c1, keys.c2, keys.one, keys.gain):
         ctx.prepare_multiplier(k)
     products = _edge_products(ctx, edges)
-    grads = _stack(ctx, [Ciphertext(ctx.params, p.data[0]) for p in products])
+    grads = _stack(ctx, [ctx.ciphertext(p.data[0]) for p in products])
     est_idx = [i for i, e in enumerate(edges) if e.estimator is not None]
     if est_idx:
         ests = [edges[i].estimator for i in est_idx]
-        comps = _stack(ctx, [Ciphertext(ctx.params, products[i].data[1]) for i in est_idx])
+        comps = _stack(ctx, [ctx.ciphertext(products[i].data[1]) for i in est_idx])
         grad, comp, carried, update = ctx.mult_many(
             [
                 (keys.c1, grads),
@@ -85,18 +102,18 @@ def evaluate_step(ctx: Context, keys: EvalKeys, edges: Sequence[EdgeInput]) -> l
         xi_next = ctx.add(carried, update)
     else:
         (grad,) = ctx.mult_many([(keys.c1, grads)])
-        comp = xi_next = Ciphertext(ctx.params, grad.data[:0])  # no edge estimates
+        comp = xi_next = ctx.ciphertext(grad.data[:0])  # no edge estimates
     out: list[EdgeOutput] = []
     for i, e in enumerate(edges):
-        g = Ciphertext(ctx.params, grad.data[i])
+        g = ctx.ciphertext(grad.data[i])
         if i in est_idx:
             j = est_idx.index(i)
             out.append(
                 EdgeOutput(
                     e.edge,
                     g,
-                    Ciphertext(ctx.params, comp.data[j]),
-                    Ciphertext(ctx.params, xi_next.data[j]),
+                    ctx.ciphertext(comp.data[j]),
+                    ctx.ciphertext(xi_next.data[j]),
                 )
             )
         else:

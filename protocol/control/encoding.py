@@ -29,6 +29,21 @@ from protocol.control.quantizers import PlaintextOverflowError, paper_plaintext_
 from protocol.crypto import noise
 from protocol.crypto.errors import NoiseBudgetError
 from protocol.crypto.params import ParamSet
+from protocol.crypto.rlwe import noise as ring_noise
+from protocol.crypto.rlwe.params import RingParamSet
+
+#: a parameter set of either family: the paper's LWE (ParamSet) or Ring-LWE/RGSW (RingParamSet)
+AnyParams = ParamSet | RingParamSet
+
+
+def plaintext_modulus(params: AnyParams) -> int:
+    """p of the LWE scheme, t of the ring family: messages live in [−p/2, p/2)."""
+    return params.t if isinstance(params, RingParamSet) else params.p
+
+
+def noise_scale(params: AnyParams) -> int:
+    """L of the LWE scheme, Δ = ⌊Q/t⌋ of the ring family: decryption is exact below half."""
+    return params.delta if isinstance(params, RingParamSet) else params.L
 
 #: significant figures of the log-quantized factors (defaults)
 SP_GAIN: Final = 1
@@ -111,9 +126,14 @@ class Encoding:
         return paper_plaintext_bound([self.sp_gain, self.sp_z, self.sp_zinv, self.sp_e], [])
 
     # -- checks ------------------------------------------------------------------------------
-    def check(self, params: ParamSet, gains: ControlGains) -> None:
-        """Refuse, before a run, an encoding whose products could leave Z_p or exceed L/2."""
-        half_p = params.p // 2
+    def check(self, params: AnyParams, gains: ControlGains) -> None:
+        """Refuse, before a run, an encoding whose products could leave Z_p or exceed L/2.
+
+        On the ring family p is its t and L its Δ (:func:`plaintext_modulus`,
+        :func:`noise_scale`).
+        """
+        p = plaintext_modulus(params)
+        half_p = p // 2
         g = self.gain_bar(gains)
         if g < 1:
             raise PlaintextOverflowError(
@@ -126,32 +146,40 @@ class Encoding:
         ):
             if bound >= half_p:
                 raise PlaintextOverflowError(
-                    f"{what} can reach {bound}, not below p/2 = {half_p} (p = {params.p}) for "
+                    f"{what} can reach {bound}, not below p/2 = {half_p} (p = {p}) for "
                     f"parameter set {params.name!r}: lower the significant figures or use a "
                     "larger p"
                 )
         worst = self.chain_noise_worst(params)
-        if 2 * worst >= params.L:
+        scale = noise_scale(params)
+        if 2 * worst >= scale:
             raise NoiseBudgetError(
                 f"worst-case noise of the control law's deepest chain is {worst}, not below "
-                f"L/2 = {params.L // 2} for parameter set {params.name!r} (N = {params.n})"
+                f"L/2 = {scale // 2} for parameter set {params.name!r} (N = {params.n})"
             )
 
-    def chain_noise_worst(self, params: ParamSet) -> int:
+    def chain_noise_worst(self, params: AnyParams) -> int:
         """Worst-case noise after Enc ×_C z̃̄ ×_C z̄ ×_C c̄ (the deepest chain)."""
         return chain_noise_worst(params, self.multiplier_bounds)
 
-    def per_step_state_noise_worst(self, params: ParamSet, gains: ControlGains) -> int:
+    def per_step_state_noise_worst(self, params: AnyParams, gains: ControlGains) -> int:
         """Worst-case noise one evolve step adds to ξ: Enc2(1)×ξ and Enc2(Ḡ)×Enc(ȳ), summed."""
+        if isinstance(params, RingParamSet):
+            # RGSW(1) ⊠ ξ adds one product term; RGSW(Ḡ) ⊠ Enc(ȳ) is Ḡ·E plus another
+            term = ring_noise.product_term(params).worst
+            return term + self.gain_bar(gains) * params.error_max + term
         fresh_digit = params.rows * params.digit_max * params.error_max
         return fresh_digit + self.gain_bar(gains) * params.error_max + fresh_digit
 
 
-def chain_noise_worst(params: ParamSet, multiplier_bounds: tuple[int, ...]) -> int:
+def chain_noise_worst(params: AnyParams, multiplier_bounds: tuple[int, ...]) -> int:
     """|e| bound of a fresh Enc multiplied by Enc2's with the given plaintext bounds in turn.
 
-    One ×_C maps noise e to m·e + D(c)·e_O (see protocol.crypto.noise.mult).
+    One ×_C maps noise e to m·e + D(c)·e_O (see protocol.crypto.noise.mult); on the ring
+    family m·e + Σ_i b_i·e_i + a_i·e'_i (protocol.crypto.rlwe.noise.external_product).
     """
+    if isinstance(params, RingParamSet):
+        return ring_noise.chain(params, multiplier_bounds).worst
     return noise.chain(params, multiplier_bounds).worst
 
 

@@ -285,6 +285,15 @@ class Context:
         balanced = self.params.digits == "balanced"
         return self.ring.mult_cold(c, self.params.base, self.l, balanced, m)
 
+    # -- constructors (the family-generic interface, docs/crypto.md §7.8) ----------------
+    def ciphertext(self, data: Elems) -> Ciphertext:
+        """Enc ciphertexts of this set from their data (leading axes: the message shape)."""
+        return Ciphertext(self.params, data)
+
+    def enc2_ciphertext(self, data: Elems) -> Enc2Ciphertext:
+        """Enc2 ciphertexts of this set from their data."""
+        return Enc2Ciphertext(self.params, data)
+
     # -- serialisation helpers -----------------------------------------------------------
     def ciphertext_from_ints(self, values: object) -> Ciphertext:
         """A ciphertext from Python ints (vectors, tests); entries reduced mod q."""
