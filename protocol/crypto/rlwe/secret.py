@@ -88,14 +88,12 @@ class RingSecretContext(RingContext):
             data[i] = keys.enc2(sk, int(v), rng, pool=pool).data
         return RingEnc2Ciphertext(self.params, data.reshape((*msg.shape, *self._ct2_tail)))
 
-    def dec_with_noise(
-        self, sk: RingSecretKey, c: RingCiphertext
-    ) -> tuple[I64, npt.NDArray[Any]]:
+    def dec_with_noise(self, sk: RingSecretKey, c: RingCiphertext) -> tuple[I64, npt.NDArray[Any]]:
         """(Dec, noise) of every ciphertext's constant coefficient; noise as Python ints."""
         self._check_ct(c)
         ps = self.params
         flat = c.data.reshape((-1, *self._ct_tail))
-        a_hat = np.ascontiguousarray(flat[:, 1])
+        a_hat = np.array(flat[:, 1], dtype=np.uint64, order="C", copy=True)  # NTT in place
         ntt.forward(a_hat, self.rns.tables)
         a_s = self.rns.mulmod(a_hat, sk.s_hat)
         ntt.inverse(a_s, self.rns.tables)
