@@ -57,3 +57,68 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             item.add_marker(pytest.mark.live)
         if module in ROOT_MODULES:
             item.add_marker(pytest.mark.root)
+
+
+# -- a router for the tests that need one --------------------------------------------------------
+
+#: how long a router (or an edge) may take to accept connections on a loaded host
+ROUTER_READY_S: Final = 30.0
+
+
+@pytest.fixture(scope="module")
+def router(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """``heform router`` on a free loopback port (scouting off); yields its endpoint.
+
+    Stopped with SIGTERM at the end of the module: it must exit 0 and free its port.
+    """
+    import signal
+    import subprocess
+    import sys
+
+    from heform.supervisor import free_port, port_accepting, wait_for
+
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    log = tmp_path_factory.mktemp("router") / "router.log"
+    with open(log, "wb") as fh:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "heform", "router", "--listen", endpoint],
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+        )
+    try:
+        wait_for(
+            lambda: port_accepting("127.0.0.1", port),
+            ROUTER_READY_S,
+            "router",
+            alive=lambda: proc.poll() is None,
+        )
+        yield endpoint
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+        code = proc.wait(15)
+    assert code == 0, log.read_text()[-2000:]
+    assert not port_accepting("127.0.0.1", port)
+
+
+@pytest.fixture(scope="module")
+def session(router: str) -> Iterator[object]:
+    """The test module's own client session on :func:`router`."""
+    from runtime.zenoh_config import ZenohOptions, open_session
+
+    with open_session(ZenohOptions(connect=(router,))) as s:
+        yield s
+
+
+@pytest.fixture(scope="module")
+def inproc_router() -> Iterator[str]:
+    """A zenoh router session inside the test process on a free loopback port (scouting off)."""
+    import zenoh
+
+    from heform.supervisor import free_port
+    from runtime.zenoh_config import ZenohOptions, build_config
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with zenoh.open(build_config(ZenohOptions(listen=(endpoint,)), mode="router")):
+        yield endpoint

@@ -31,7 +31,7 @@ from agent_client.sim_link import SimLink
 from agent_client.trust import write_trust_file
 from edge_server.signing import create_signing_key
 from heform.inprocess import EncryptedController
-from heform.supervisor import free_port, port_accepting, wait_for
+from heform.supervisor import wait_for
 from protocol import keys as K
 from protocol import sim_messages as S
 from protocol.auth import EdgeSigner, format_public_key
@@ -47,7 +47,6 @@ from protocol.messages import (
     StepResult,
     key_set_id,
 )
-from runtime.zenoh_config import ZenohOptions, open_session
 from sim.runner import make_world
 
 PY = [sys.executable, "-m", "heform"]
@@ -129,28 +128,6 @@ def test_default_keys_come_from_the_os_not_from_the_world_seed() -> None:
 
 
 # -- with a router -----------------------------------------------------------------------------
-
-
-@pytest.fixture(scope="module")
-def router(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
-    """A router process on a free port."""
-    port = free_port()
-    log = tmp_path_factory.mktemp("router") / "router.log"
-    with open(log, "wb") as fh:
-        proc = subprocess.Popen(
-            [*PY, "router", "--listen", f"tcp/127.0.0.1:{port}"], stdout=fh, stderr=fh
-        )
-    wait_for(lambda: port_accepting("127.0.0.1", port), READY_S, "router")
-    yield f"tcp/127.0.0.1:{port}"
-    proc.send_signal(signal.SIGTERM)
-    assert proc.wait(15) == 0
-
-
-@pytest.fixture(scope="module")
-def session(router: str) -> Iterator[zenoh.Session]:
-    s = open_session(ZenohOptions(connect=(router,)))
-    yield s
-    s.close()
 
 
 #: the fake edges' signing key; every agent of this module trusts it

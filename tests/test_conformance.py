@@ -30,7 +30,7 @@ import pytest
 import zenoh
 
 from heform.conformance import CASE_NAMES, CaseResult, SuiteConfig, run_suite
-from heform.supervisor import port_accepting
+from heform.supervisor import free_port, port_accepting
 from protocol import keys as K
 from protocol.auth import EdgeSigner
 from protocol.codec import decode, encode
@@ -63,14 +63,6 @@ class Proc:
             return "\n".join(self.log.read_text(errors="replace").splitlines()[-n:])
         except OSError:
             return ""
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _group_empty(pgid: int) -> bool:
@@ -131,23 +123,6 @@ def _wait(condition: object, what: str, proc: Proc) -> None:
 def log_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Where the children's logs go."""
     return tmp_path_factory.mktemp("conformance")
-
-
-@pytest.fixture(scope="module")
-def router(log_dir: Path) -> Iterator[str]:
-    """``heform router`` on a random loopback port; ready when the port accepts."""
-    port = _free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    with _child("router", ["router", "--listen", endpoint], log_dir) as proc:
-        _wait(lambda: port_accepting("127.0.0.1", port), "router port", proc)
-        yield endpoint
-
-
-@pytest.fixture(scope="module")
-def session(router: str) -> Iterator[zenoh.Session]:
-    """The test's own client session (scouting off, as build_config makes it)."""
-    with zenoh.open(build_config(ZenohOptions(connect=(router,)), mode="client")) as s:
-        yield s
 
 
 @dataclass(frozen=True)
@@ -391,7 +366,7 @@ def test_usage_example_passes_as_written(log_dir: Path) -> None:
     lines = [ln.split("#")[0].strip().rstrip("&").strip() for ln in block.group(1).splitlines()]
     argv = {ln.split()[1]: shlex.split(ln)[2:] for ln in lines if ln.startswith("heform ")}
     assert {"router", "edge", "conformance"} <= set(argv), lines
-    port = _free_port()
+    port = free_port()
 
     def local(args: list[str]) -> list[str]:
         return [a.replace("127.0.0.1:7447", f"127.0.0.1:{port}") for a in args]

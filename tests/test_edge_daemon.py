@@ -23,7 +23,7 @@ from agent_client.daemon import AgentDaemon
 from agent_client.edge_client import EdgeClient
 from agent_client.encrypted import EncryptedAgent
 from edge_server.signing import create_signing_key, load_signing_key
-from heform.supervisor import free_port, port_accepting, wait_for
+from heform.supervisor import wait_for
 from protocol import keys as K
 from protocol.auth import EdgeSigner
 from protocol.codec import decode, encode
@@ -47,7 +47,6 @@ from protocol.messages import (
     StepResult,
     key_set_id,
 )
-from runtime.zenoh_config import ZenohOptions, open_session
 from sim.runner import make_world
 
 PY = [sys.executable, "-m", "heform"]
@@ -73,26 +72,6 @@ def stop(proc: subprocess.Popen[bytes], timeout: float = 15.0) -> int:
             proc.wait()
             raise
     return int(proc.returncode)
-
-
-@pytest.fixture(scope="module")
-def router(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
-    """A router process on a free port; yields its endpoint."""
-    port = free_port()
-    log = tmp_path_factory.mktemp("router") / "router.log"
-    proc = start(["router", "--listen", f"tcp/127.0.0.1:{port}"], log)
-    wait_for(lambda: port_accepting("127.0.0.1", port), READY_S, "router")
-    yield f"tcp/127.0.0.1:{port}"
-    assert stop(proc) == 0
-    assert not port_accepting("127.0.0.1", port)
-
-
-@pytest.fixture(scope="module")
-def session(router: str) -> Iterator[zenoh.Session]:
-    """The test's own client session."""
-    s = open_session(ZenohOptions(connect=(router,)))
-    yield s
-    s.close()
 
 
 def edge_alive(session: zenoh.Session, edge_id: str, fleet: str) -> bool:

@@ -6,13 +6,12 @@ import json
 import os
 import queue
 import signal
-import socket
 import subprocess
 import sys
 import threading
 import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
@@ -42,19 +41,10 @@ TIMEOUT_S: Final[float] = 60.0
 Policy = Callable[[Measurement], tuple[float, float]]
 
 
-def _free_port() -> int:
-    """A free loopback TCP port."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @pytest.fixture(scope="module")
-def router() -> Iterator[str]:
-    """A zenoh router session in this process on a random loopback port (scouting off)."""
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    with zenoh.open(build_config(ZenohOptions(listen=(endpoint,)), mode="router")):
-        yield endpoint
+def router(inproc_router: str) -> str:
+    """This module's routers live in the test process (conftest.inproc_router)."""
+    return inproc_router
 
 
 def zero_policy(_m: Measurement) -> tuple[float, float]:

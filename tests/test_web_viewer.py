@@ -20,13 +20,13 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Final
 
 import numpy as np
 import pytest
 
+from heform.supervisor import free_port
 from runtime.rerun_sink import ROBOT_COLORS
 
 REPO: Final[Path] = Path(__file__).resolve().parents[1]
@@ -54,23 +54,10 @@ pytestmark = pytest.mark.skipif(
 )
 
 
-def _free_port() -> int:
-    """A free loopback TCP port."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @pytest.fixture(scope="module")
-def router() -> Iterator[str]:
-    """A zenoh router in this process on a random loopback port (scouting off)."""
-    import zenoh
-
-    from runtime.zenoh_config import ZenohOptions, build_config
-
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    with zenoh.open(build_config(ZenohOptions(listen=(endpoint,)), mode="router")):
-        yield endpoint
+def router(inproc_router: str) -> str:
+    """This module's routers live in the test process (conftest.inproc_router)."""
+    return inproc_router
 
 
 class Chromium:
@@ -205,7 +192,7 @@ def _accepts(port: int) -> bool:
 
 def test_web_viewer_renders_the_robots(router: str, tmp_path: Path) -> None:
     """The served viewer, loaded in headless chromium, shows the robot discs."""
-    web_port = _free_port()
+    web_port = free_port()
     argv = [
         sys.executable, "-m", "heform", "sim", "--connect", router, "--fleet", "web",
         "--rerun", f"web:{web_port}", "--duration", "600", "--world", "pymunk",
