@@ -67,7 +67,7 @@ def test_close_stops_the_thread() -> None:
     sk = ctx.keygen(rng)
     pool = ZeroPool(ctx, sk, capacity=2, rng=rng.spawn("pool"))
     assert pool.wait_filled(2, timeout=TIMEOUT)  # full: the filler waits on its condition
-    thread = pool._thread
+    thread = pool._filler._thread
     assert thread is not None and thread.is_alive()
     pool.close()
     thread.join(timeout=TIMEOUT)
@@ -140,4 +140,4 @@ def test_close_stops_a_paused_filler() -> None:
     pool = ZeroPool(ctx, ctx.keygen(rng), capacity=2, rng=rng.spawn("pool"), batch=2)
     pool.pause()
     pool.close()
-    assert pool._thread is not None and not pool._thread.is_alive()
+    assert pool._filler._thread is not None and not pool._filler._thread.is_alive()

@@ -22,8 +22,6 @@ Gaussian (σ = 3.2, cut at 12σ), the uniform ``a`` parts and the 32-byte seeds.
 
 from __future__ import annotations
 
-import threading
-from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -31,6 +29,7 @@ import numpy as np
 import numpy.typing as npt
 
 from protocol.crypto.errors import PlaintextRangeError
+from protocol.crypto.filler import Filler
 from protocol.crypto.rlwe import ntt
 from protocol.crypto.rlwe.ciphertext import (
     SEED_BYTES,
@@ -241,61 +240,42 @@ class RgswPool:
     ) -> None:
         self._sk = sk
         self.capacity = max(1, capacity)
-        self._rng = rng or CryptoRng()
-        self._miss_rng = self._rng.spawn("miss")
-        self._items: deque[RgswZero] = deque()
-        self._cond = threading.Condition()
-        self._stop = threading.Event()
-        self._idle = threading.Event()
-        self._idle.set()
+        rng = rng or CryptoRng()
+        self._miss_rng = rng.spawn("miss")
+        self._filler: Filler[RgswZero] = Filler(
+            lambda r: [rgsw_zero(sk, r)],
+            capacity=self.capacity,
+            batch=1,
+            rng=rng,
+            name="rgsw-pool",
+        )
         self.misses = 0
-        self._thread: threading.Thread | None = None
         if start:
             self.start()
 
     def start(self) -> None:
         """Start the background filler."""
-        if self._thread is None:
-            self._thread = threading.Thread(target=self._fill, name="rgsw-pool", daemon=True)
-            self._thread.start()
-
-    def _fill(self) -> None:
-        while not self._stop.is_set():
-            with self._cond:
-                while len(self._items) >= self.capacity and not self._stop.is_set():
-                    self._cond.wait(0.5)
-            while not self._idle.wait(0.5):
-                if self._stop.is_set():
-                    return
-            if self._stop.is_set():
-                return
-            z = rgsw_zero(self._sk, self._rng)
-            with self._cond:
-                self._items.append(z)
-                self._cond.notify_all()
+        self._filler.start()
 
     def pause(self) -> None:
         """Hold the filler after its current block."""
-        self._idle.clear()
+        self._filler.pause()
 
     def resume(self) -> None:
         """Let the filler run again."""
-        self._idle.set()
+        self._filler.resume()
 
     def __len__(self) -> int:
-        with self._cond:
-            return len(self._items)
+        return len(self._filler)
 
     def wait_filled(self, count: int, timeout: float) -> bool:
         """Block until ``count`` blocks are ready or ``timeout`` seconds pass."""
-        with self._cond:
-            return self._cond.wait_for(lambda: len(self._items) >= count, timeout)
+        return self._filler.wait_filled(count, timeout)
 
     def take(self) -> RgswZero:
         """One Z (never handed out twice)."""
-        with self._cond:
-            z = self._items.popleft() if self._items else None
-            self._cond.notify_all()
+        got = self._filler.pop(1)
+        z = got[0] if got else None
         if z is None:
             self.misses += 1
             z = rgsw_zero(self._sk, self._miss_rng)
@@ -303,12 +283,7 @@ class RgswPool:
 
     def close(self) -> None:
         """Stop the filler thread."""
-        self._stop.set()
-        self._idle.set()
-        with self._cond:
-            self._cond.notify_all()
-        if self._thread is not None:
-            self._thread.join(timeout=5)
+        self._filler.close()
 
     def __enter__(self) -> RgswPool:
         return self
