@@ -424,11 +424,19 @@ def _own_token_only(
         tokens.append(session.liveliness().declare_token(K.edge_alive_key(FLEET, own)))
         own_key = K.edge_alive_key(FLEET, own)
         assert seen.wait_for(lambda: own_key in seen.tokens, CAMPAIGN_S), seen.tokens
-    queried = {
-        str(r.ok.key_expr)
-        for r in watcher.liveliness().get(K.edge_alive_pattern(FLEET), timeout=10)
-        if r.ok is not None
-    }
+    # A liveliness query can reach the router before the token's route does (seen on a loaded
+    # CI host: an empty answer right after the subscriber saw the token): ask again, bounded.
+    queried: set[str] = set()
+    deadline = time.monotonic() + CAMPAIGN_S
+    while True:
+        queried = {
+            str(r.ok.key_expr)
+            for r in watcher.liveliness().get(K.edge_alive_pattern(FLEET), timeout=10)
+            if r.ok is not None
+        }
+        if not own or K.edge_alive_key(FLEET, own) in queried or time.monotonic() > deadline:
+            break
+        threading.Event().wait(0.1)  # a pause between bounded retries, not an assertion's wait
     with seen.cond:
         subscribed = set(seen.tokens)
     for t in tokens:
