@@ -21,6 +21,7 @@ from protocol.control.dataflow import EdgeInput, EdgeOutput, EstimatorInput, Eva
 from protocol.control.encoding import AnyParams, Encoding, noise_scale
 from protocol.control.law import AgentLaw, AgentMeasurement
 from protocol.control.quantizers import QuantizerError, quantize_log, quantize_uniform
+from protocol.crypto.errors import CiphertextShapeError
 from protocol.crypto.lwe import Ciphertext, Enc2Ciphertext
 from protocol.crypto.pool import ZeroPool
 from protocol.crypto.rlwe.params import RingParamSet
@@ -64,6 +65,8 @@ class _EdgePrivate:
     expect_grad: list[int]
     expect_comp: list[int] | None
     expect_xi: int | None
+    #: packed ring step (docs/crypto.md §7.9): the coefficients each result is read from
+    slots: tuple[list[int], list[int], list[int]] | None = None
 
 
 @dataclass
@@ -143,6 +146,8 @@ class EncryptedAgent:
         self.ctx: Any = (
             RingSecretContext(params) if isinstance(params, RingParamSet) else SecretContext(params)
         )
+        #: the ring family runs the law packed (docs/crypto.md §7.9); the LWE path never does
+        self.packed = isinstance(params, RingParamSet)
         self._rng = rng or CryptoRng()
         self._sk = self.ctx.keygen(self._rng)
         self.pool: ZeroPool | RgswPool | None = None
@@ -207,8 +212,8 @@ class EncryptedAgent:
 
     @property
     def enc2_per_step(self) -> int:
-        """Enc2 ciphertexts one step makes: z̄ (2 components) and z̃̄ on every edge."""
-        return 3 * len(self.law.edges)
+        """Enc2 ciphertexts one step makes: z̄ (2 components, or 1 packed) and z̃̄ per edge."""
+        return (2 if self.packed else 3) * len(self.law.edges)
 
     @property
     def agent(self) -> int:
@@ -281,6 +286,8 @@ class EncryptedAgent:
                     expect_xi=expect_xi,
                 )
             )
+        if self.packed:
+            return self._encrypt_packed(enc2_msgs, enc_msgs, pending, private), private
         # All Enc2 of the step in one call: with a pool their masks are one contiguous
         # pooled block, handed out as views; on the wire each is still its own block. All
         # Enc likewise (one call instead of one per integer: ≈ 0.1 ms each at N = 10).
@@ -308,23 +315,86 @@ class EncryptedAgent:
             )
         return inputs, private
 
+    def _encrypt_packed(
+        self,
+        enc2_msgs: list[int],
+        enc_msgs: list[int],
+        pending: list[tuple[str, int, tuple[int, int | None] | None, int]],
+        private: StepPrivate,
+    ) -> list[EdgeInput]:
+        """The step's inputs packed (docs/crypto.md §7.9): the same integers, fewer ciphertexts.
+
+        Edge k (of K) owns the slots 4k … 4k+3: ē_k at 4k and μ̄_k at 4k+2 of the step's one
+        RLWE A; the j-th estimating edge's ȳ sits at 4(K+j), where its state ξ̄̄ lives too.
+        RGSW(z̄_x + z̄_y·X) ⊠ RGSW(z̃̄) ⊠ A puts z̄_x·z̃̄·ē, z̄_y·z̃̄·ē, z̄_x·z̃̄·μ̄, z̄_y·z̃̄·μ̄ at
+        4k … 4k+3 (X shifts by one; the other slots' products land outside the block).
+        """
+        if not pending:
+            return []
+        big_k = len(pending)
+        n_est = sum(1 for p in pending if p[2] is not None)
+        width = 4 * (big_k + n_est)
+        if width >= self.params.n:
+            raise QuantizerError(
+                f"{big_k} edges need {width} slots, more than the ring degree {self.params.n}"
+            )
+        a_poly = [0] * width
+        xi_polys: list[list[int]] = []
+        y_slot: list[int | None] = []
+        j = 0
+        for k, (_label, e_at, est_at, _edge) in enumerate(pending):
+            a_poly[4 * k] = enc_msgs[e_at]
+            if est_at is None:
+                y_slot.append(None)
+                continue
+            y_at, xi_at = est_at
+            slot = 4 * (big_k + j)
+            j += 1
+            a_poly[4 * k + 2] = enc_msgs[y_at + 1]  # μ̄
+            a_poly[slot] = enc_msgs[y_at]  # ȳ
+            y_slot.append(slot)
+            if xi_at is not None:  # refresh: ξ̄̄ re-encrypted at its slot
+                poly = [0] * (slot + 1)
+                poly[slot] = enc_msgs[xi_at]
+                xi_polys.append(poly)
+        polys: list[list[int]] = []
+        for k in range(big_k):
+            polys.extend([enc2_msgs[3 * k : 3 * k + 2], [enc2_msgs[3 * k + 2]]])
+        rgsw = self.ctx.enc2_poly(self._sk, polys, self._rng, pool=self.pool).data
+        a_ct = self.ctx.ciphertext(self.ctx.enc_poly(self._sk, [a_poly], self._rng).data[0])
+        xis = self.ctx.enc_poly(self._sk, xi_polys, self._rng).data if xi_polys else None
+        inputs: list[EdgeInput] = []
+        j = 0
+        for k, (label, _e_at, est_at, edge) in enumerate(pending):
+            pe = private.edges[k]
+            slot = y_slot[k]
+            est_in: EstimatorInput | None = None
+            if est_at is not None and slot is not None:
+                if est_at[1] is None:
+                    xi_ct = self._xi_ct[edge]
+                else:
+                    assert xis is not None
+                    xi_ct = self.ctx.ciphertext(xis[j])
+                    j += 1
+                est_in = EstimatorInput(y=a_ct, mu=a_ct, xi=xi_ct)
+            pe.slots = ([4 * k, 4 * k + 1], [4 * k + 2, 4 * k + 3], [] if slot is None else [slot])
+            inputs.append(
+                EdgeInput(
+                    edge=label,
+                    z=self.ctx.enc2_ciphertext(rgsw[2 * k]),
+                    z_inv=self.ctx.enc2_ciphertext(rgsw[2 * k + 1]),
+                    e=a_ct,
+                    estimator=est_in,
+                )
+            )
+        return inputs
+
     def finish(
         self, outputs: Sequence[EdgeOutput], private: StepPrivate
     ) -> npt.NDArray[np.float64]:
         """Decrypt, rescale and sum: u_i = −Σ b_ik g_k + Σ_tail h_k; advance μ̂."""
         by_label: Mapping[str, EdgeOutput] = {o.edge: o for o in outputs}
-        # Every result ciphertext of the step decrypted in one call, then read back per edge.
-        parts: list[Ciphertext] = []
-        for pe in private.edges:
-            out = by_label.get(pe.label)
-            if out is None:
-                raise ValueError(f"edge result for {pe.label} missing")
-            parts.append(out.gradient)
-            if pe.expect_comp is not None and pe.scale_comp is not None:
-                if out.compensation is None or out.xi_next is None:
-                    raise ValueError(f"estimator results for {pe.label} missing")
-                parts.extend([out.compensation, out.xi_next])
-        ints, noises = self._dec_all(parts)
+        ints, noises = self.decrypt_step(outputs, private)
         failed = self._check(private, ints, noises)
         if failed:
             self.rejected_results += 1
@@ -395,6 +465,39 @@ class EncryptedAgent:
                 if noise_max < half_l and noise > noise_max:
                     failed.append(("noise", f"{where}: noise {noise} beyond its bound {noise_max}"))
         return failed
+
+    def decrypt_step(
+        self, outputs: Sequence[EdgeOutput], private: StepPrivate
+    ) -> tuple[npt.NDArray, npt.NDArray]:
+        """Every result integer of the step and its noise, flattened in edge order.
+
+        Per edge: the gradient (2), and on estimating edges the compensation (2) and ξ̄̄(t+1),
+        all decrypted in one call; on a packed step each read from its slots.
+        """
+        by_label: Mapping[str, EdgeOutput] = {o.edge: o for o in outputs}
+        parts: list[Ciphertext] = []
+        slots: list[list[int]] = []
+        for pe in private.edges:
+            out = by_label.get(pe.label)
+            if out is None:
+                raise ValueError(f"edge result for {pe.label} missing")
+            parts.append(out.gradient)
+            if pe.slots is not None:
+                slots.append(pe.slots[0])
+            if pe.expect_comp is not None and pe.scale_comp is not None:
+                if out.compensation is None or out.xi_next is None:
+                    raise ValueError(f"estimator results for {pe.label} missing")
+                parts.extend([out.compensation, out.xi_next])
+                if pe.slots is not None:
+                    slots.extend([pe.slots[1], pe.slots[2]])
+        if not self.packed:
+            return self._dec_all(parts)
+        for c in parts:
+            if c.shape != ():
+                raise CiphertextShapeError(f"a packed result must have shape (), got {c.shape}")
+        both = self.ctx.ciphertext(np.stack([c.data for c in parts]))
+        m, e = self.ctx.dec_slots_with_noise(self._sk, both, slots)
+        return m, e
 
     def _dec_all(self, parts: Sequence[Ciphertext]) -> tuple[npt.NDArray, npt.NDArray]:
         """(Dec, noise) of every ciphertext of ``parts``, flattened in order."""

@@ -188,10 +188,12 @@ def _bench(family: str, n: int, samples: int, deadline: float, meas: list) -> li
 def ring_wire_bytes(ps: Any, law: Any, mode: str = "evolve") -> dict[str, int]:
     """Bytes of one agent step (agent → edge and back) and of the evaluation keys.
 
-    Up, per edge: RGSW(z̄_x), RGSW(z̄_y), RGSW(z̃̄) seeded and RLWE(ē) seeded; on an estimating
-    edge also RLWE(ȳ), RLWE(μ̄) seeded and the state RLWE(ξ̄̄) (an edge result in evolve mode:
-    whole). Down, per edge: the gradient (2 RLWE), and on estimating edges the compensation
-    (2) and ξ̄̄(t+1), all whole (results have no seed). Keys: RGSW of c̄1, c̄2, 1, Ḡ, seeded.
+    The ring family's step is packed (docs/crypto.md §7.9). Up, per edge: RGSW(z̄_x + z̄_y·X)
+    and RGSW(z̃̄), seeded; once a step the seeded RLWE A that holds every edge's ē (and the
+    estimating edges' μ̄ and ȳ); per estimating edge the state RLWE(ξ̄̄) (an edge result in
+    evolve mode: whole). Down, per edge: the gradient RLWE (2 slots), and on estimating edges
+    the compensation RLWE (2 slots) and ξ̄̄(t+1), all whole (results have no seed). Keys: RGSW
+    of c̄1, c̄2, 1, Ḡ, seeded.
     """
     from protocol.crypto.rlwe.wire import rgsw_bytes, rlwe_bytes
 
@@ -200,13 +202,14 @@ def ring_wire_bytes(ps: Any, law: Any, mode: str = "evolve") -> dict[str, int]:
         rgsw_s = rgsw_bytes(ps, seeded=True, packed=packed)
         rlwe_s = rlwe_bytes(ps, seeded=True, packed=packed)
         rlwe_f = rlwe_bytes(ps, packed=packed)
-        up = down = 0
+        up = rlwe_s if law.edges else 0
+        down = 0
         for e in law.edges:
-            up += 3 * rgsw_s + rlwe_s
-            down += 2 * rlwe_f
+            up += 2 * rgsw_s
+            down += rlwe_f
             if e.estimating:
-                up += 2 * rlwe_s + (rlwe_f if mode == "evolve" else rlwe_s)
-                down += 3 * rlwe_f
+                up += rlwe_f if mode == "evolve" else rlwe_s
+                down += 2 * rlwe_f
         out[f"up{tag}"], out[f"down{tag}"] = up, down
         out[f"step{tag}"] = up + down
         out[f"keys{tag}"] = 4 * rgsw_s
@@ -226,7 +229,8 @@ def _bench_ring(name: str, samples: int, meas: list) -> list[StepRow]:
     rows = []
     for variant in ("pooled", "fresh"):
         n_samples = samples if variant == "pooled" else max(1, min(samples, 10))
-        pool = n_samples * ENC2_PER_STEP + 8 if variant == "pooled" else 0
+        # the packed step makes 2 RGSW per edge (docs/crypto.md §7.9)
+        pool = n_samples * 2 * len(law.edges) + 8 if variant == "pooled" else 0
         agent = EncryptedAgent(law, ps, rng=CryptoRng.from_seed(2), pool_capacity=pool)
         if agent.pool is not None:
             agent.pool.wait_filled(pool, timeout=600.0)
@@ -276,12 +280,7 @@ def _bench_ring(name: str, samples: int, meas: list) -> list[StepRow]:
 
 def _check_us(agent: Any, out: Any, private: Any) -> tuple[float, float]:
     """µs of finish's checks on this step's decryptions, with and without verify."""
-    parts = []
-    for pe, o in zip(private.edges, out, strict=True):
-        parts.append(o.gradient)
-        if pe.expect_comp is not None:
-            parts.extend([o.compensation, o.xi_next])
-    ints, noises = agent._dec_all(parts)
+    ints, noises = agent.decrypt_step(out, private)
     verify = agent.verify
     t0 = time.perf_counter()
     agent._check(private, ints, noises)
@@ -315,12 +314,7 @@ def _auth_and_check_us(
     ok = trust.verify(att, "bench", "result", 0, ksid, 1, data)
     t2 = time.perf_counter()
     assert ok
-    parts = []
-    for pe, o in zip(private.edges, out, strict=True):
-        parts.append(o.gradient)
-        if pe.expect_comp is not None:
-            parts.extend([o.compensation, o.xi_next])
-    ints, noises = agent._dec_all(parts)
+    ints, noises = agent.decrypt_step(out, private)
     verify = agent.verify
     t3 = time.perf_counter()
     agent._check(private, ints, noises)

@@ -179,7 +179,8 @@ def chain_noise_worst(params: AnyParams, multiplier_bounds: tuple[int, ...]) -> 
     family m·e + Σ_i b_i·e_i + a_i·e'_i (protocol.crypto.rlwe.noise.external_product).
     """
     if isinstance(params, RingParamSet):
-        return ring_noise.chain(params, multiplier_bounds).worst
+        # the ring family runs the law packed: z̄ multiplies as z̄_x + z̄_y·X (§7.9)
+        return ring_noise.chain(params, ring_noise.packed_bounds(multiplier_bounds)).worst
     return noise.chain(params, multiplier_bounds).worst
 
 

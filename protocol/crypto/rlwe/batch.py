@@ -76,6 +76,9 @@ class RingEnc2Ciphertext:
 class RingContext:
     """The public evaluator of one ring parameter set, with the LWE Context's interface."""
 
+    #: RGSW may encrypt polynomials, so the law may run packed (docs/crypto.md §7.9)
+    packs_polynomials = True
+
     def __init__(self, params: RingParamSet) -> None:
         self.params = params
         self.rns = RnsContext.of(params)

@@ -224,6 +224,43 @@ def enc2(
     return RgswCiphertext(ps, add_gadget(ps, z.data, m), z.seed)
 
 
+def gadget_polys(ps: RingParamSet, coeffs: Sequence[int]) -> U64:
+    """(d, k, n) NTT-domain residues of M·B^i for the polynomial M = Σ_c coeffs[c]·X^c."""
+    values = _message(ps, coeffs)
+    out = np.zeros((ps.digits, ps.k, ps.n), dtype=np.uint64)
+    for i in range(ps.digits):
+        g = 1 << (ps.base_bits * i)
+        for c, v in enumerate(values):
+            if v:
+                for j, q in enumerate(ps.primes):
+                    out[i, j, c] = (v * g) % q
+    ntt.forward(out, RnsContext.of(ps).tables)
+    return out
+
+
+def enc2_poly(
+    sk: RingSecretKey,
+    coeffs: Sequence[int],
+    rng: CryptoRng | None = None,
+    *,
+    pool: RgswPool | None = None,
+) -> RgswCiphertext:
+    """RGSW(M) = Z + M·G for the polynomial M = Σ_c coeffs[c]·X^c (docs/crypto.md §7.9).
+
+    RGSW(M) ⊠ RLWE(x) decrypts to the negacyclic product M·x; with M = m (one coefficient)
+    this is :func:`enc2` bit for bit. The rows and seeds are those of Z, as in :func:`enc2`.
+    """
+    ps = sk.params
+    gp = gadget_polys(ps, coeffs)
+    z = pool.take() if pool is not None else rgsw_zero(sk, rng)
+    ctx = RnsContext.of(ps)
+    d = ps.digits
+    data = z.data
+    data[:d, 0] = ctx.add(data[:d, 0], gp)
+    data[d:, 1] = ctx.add(data[d:, 1], gp)
+    return RgswCiphertext(ps, data, z.seed)
+
+
 class RgswPool:
     """A bounded pool of RGSW-of-zero blocks Z, refilled by a daemon thread.
 

@@ -47,6 +47,9 @@ from protocol.crypto.rlwe.primes import ntt_primes_below
 #: (‖z‖⁻¹ <= 10^3) ×_C z̄ (<= 10^4) ×_C c̄ (gains <= 10); protocol.control.encoding's
 #: DEFAULT_MULTIPLIERS (a test keeps the two equal)
 LAW_CHAIN: Final = (10**3, 10**4, 10)
+#: the packed law (docs/crypto.md §7.9) multiplies by RGSW(z̄_x + z̄_y·X): a polynomial M adds
+#: M·e to the noise, |(M·e)_i| <= ‖M‖₁·‖e‖∞, and ‖z̄_x + z̄_y·X‖₁ <= 2·10^4
+PACKED_LAW_CHAIN: Final = (10**3, 2 * 10**4, 10)
 #: the planner's least worst-case margin log2((Δ/2)/worst)
 MIN_MARGIN_BITS: Final = 1.0
 
@@ -89,6 +92,19 @@ def chain(
 def law_chain(params: RingParamSet) -> NoiseBound:
     """Noise of the control law's deepest chain Enc(ē) ⊠ z̃̄ ⊠ z̄ ⊠ c̄."""
     return chain(params, LAW_CHAIN)
+
+
+def packed_bounds(multiplier_bounds: Sequence[int]) -> tuple[int, ...]:
+    """The packed law's ‖M‖₁ bounds from the integer chain's (z̃̄, z̄, c̄): z̄'s doubled."""
+    b = [abs(int(m)) for m in multiplier_bounds]
+    if len(b) != 3:
+        raise ValueError(f"the law's chain has 3 multipliers (z̃̄, z̄, c̄), got {len(b)}")
+    return (b[0], 2 * b[1], b[2])
+
+
+def packed_law_chain(params: RingParamSet) -> NoiseBound:
+    """Noise of the packed law's deepest chain RLWE(A) ⊠ z̃̄ ⊠ (z̄_x + z̄_y·X) ⊠ c̄ (§7.9)."""
+    return chain(params, PACKED_LAW_CHAIN)
 
 
 def fits(params: RingParamSet, bound: NoiseBound) -> bool:

@@ -18,12 +18,13 @@ as an object array of Python ints.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-from protocol.crypto.errors import PlaintextRangeError
+from protocol.crypto.errors import CiphertextShapeError, PlaintextRangeError
 from protocol.crypto.rlwe import keys, ntt
 from protocol.crypto.rlwe.batch import RingCiphertext, RingContext, RingEnc2Ciphertext
 from protocol.crypto.rlwe.keys import RgswPool, RingSecretKey
@@ -31,6 +32,7 @@ from protocol.crypto.rlwe.params import get_ring_preset
 from protocol.crypto.rng import CryptoRng
 
 I64 = npt.NDArray[np.int64]
+U64 = npt.NDArray[np.uint64]
 
 __all__ = ["RgswPool", "RingSecretContext", "RingSecretKey"]
 
@@ -88,27 +90,77 @@ class RingSecretContext(RingContext):
             data[i] = keys.enc2(sk, int(v), rng, pool=pool).data
         return RingEnc2Ciphertext(self.params, data.reshape((*msg.shape, *self._ct2_tail)))
 
-    def dec_with_noise(self, sk: RingSecretKey, c: RingCiphertext) -> tuple[I64, npt.NDArray[Any]]:
-        """(Dec, noise) of every ciphertext's constant coefficient; noise as Python ints."""
-        self._check_ct(c)
-        ps = self.params
-        flat = c.data.reshape((-1, *self._ct_tail))
+    def enc_poly(
+        self, sk: RingSecretKey, polys: Sequence[Sequence[int]], rng: CryptoRng | None = None
+    ) -> RingCiphertext:
+        """One seeded RLWE per polynomial (coefficient lists): message shape (len(polys),)."""
+        rng = rng or CryptoRng()
+        data = np.empty((len(polys), *self._ct_tail), dtype=np.uint64)
+        for i, p in enumerate(polys):
+            data[i] = keys.enc(sk, [int(v) for v in p], rng).data
+        return RingCiphertext(self.params, data)
+
+    def enc2_poly(
+        self,
+        sk: RingSecretKey,
+        polys: Sequence[Sequence[int]],
+        rng: CryptoRng | None = None,
+        pool: RgswPool | None = None,
+    ) -> RingEnc2Ciphertext:
+        """One RGSW per polynomial M (coefficient lists), Z from ``pool`` when given."""
+        rng = rng or CryptoRng()
+        data = np.empty((len(polys), *self._ct2_tail), dtype=np.uint64)
+        for i, p in enumerate(polys):
+            data[i] = keys.enc2_poly(sk, [int(v) for v in p], rng, pool=pool).data
+        return RingEnc2Ciphertext(self.params, data)
+
+    def _phases(self, sk: RingSecretKey, flat: U64) -> U64:
+        """b + a·s of every ciphertext of (M, 2, k, n) data: residues (M, k, n)."""
         a_hat = np.array(flat[:, 1], dtype=np.uint64, order="C", copy=True)  # NTT in place
         ntt.forward(a_hat, self.rns.tables)
         a_s = self.rns.mulmod(a_hat, sk.s_hat)
         ntt.inverse(a_s, self.rns.tables)
-        ph = self.rns.add(np.ascontiguousarray(flat[:, 0]), a_s)  # (M, k, n)
+        return self.rns.add(np.ascontiguousarray(flat[:, 0]), a_s)
+
+    def _decode(self, x: int) -> tuple[int, int]:
+        """(message in Z_t, exact noise) of one phase coefficient given mod Q."""
+        ps = self.params
+        big_q, delta, t = ps.Q, ps.delta, ps.t
+        x %= big_q
+        if x >= big_q - big_q // 2:
+            x -= big_q
+        m = (2 * x + delta) // (2 * delta)
+        return (m + t // 2) % t - t // 2, x - delta * m
+
+    def dec_slots_with_noise(
+        self, sk: RingSecretKey, c: RingCiphertext, slots: Sequence[Sequence[int]]
+    ) -> tuple[I64, npt.NDArray[Any]]:
+        """(Dec, noise) of coefficients ``slots[i]`` of ciphertext i, flattened in order.
+
+        The packed messages of §7.9: one phase per ciphertext, then CRT only at the slots read.
+        """
+        self._check_ct(c)
+        flat = c.data.reshape((-1, *self._ct_tail))
+        if len(slots) != len(flat):
+            raise CiphertextShapeError(f"{len(slots)} slot lists for {len(flat)} ciphertexts")
+        ph = self._phases(sk, flat)
         crt = self.rns._crt
-        big_q, half, delta, t = ps.Q, ps.Q // 2, ps.delta, ps.t
-        ms = np.empty(len(flat), dtype=np.int64)
-        es = np.empty(len(flat), dtype=object)
-        for i in range(len(flat)):
-            x = sum(w * int(ph[i, j, 0]) for j, w in enumerate(crt)) % big_q
-            if x >= big_q - half:
-                x -= big_q
-            m = (2 * x + delta) // (2 * delta)
-            es[i] = x - delta * m
-            ms[i] = (m + t // 2) % t - t // 2
+        ms: list[int] = []
+        es: list[int] = []
+        for i, where in enumerate(slots):
+            for j in where:
+                m, e = self._decode(sum(w * int(ph[i, r, j]) for r, w in enumerate(crt)))
+                ms.append(m)
+                es.append(e)
+        noises = np.empty(len(es), dtype=object)
+        noises[:] = es
+        return np.array(ms, dtype=np.int64), noises
+
+    def dec_with_noise(self, sk: RingSecretKey, c: RingCiphertext) -> tuple[I64, npt.NDArray[Any]]:
+        """(Dec, noise) of every ciphertext's constant coefficient; noise as Python ints."""
+        self._check_ct(c)
+        flat = c.data.reshape((-1, *self._ct_tail))
+        ms, es = self.dec_slots_with_noise(sk, c, [[0]] * len(flat))
         return ms.reshape(c.shape), es.reshape(c.shape)
 
     def dec(self, sk: RingSecretKey, c: RingCiphertext) -> I64:
