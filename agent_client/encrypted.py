@@ -21,7 +21,7 @@ from protocol.control.dataflow import EdgeInput, EdgeOutput, EstimatorInput, Eva
 from protocol.control.encoding import AnyParams, Encoding, noise_scale
 from protocol.control.law import AgentLaw, AgentMeasurement
 from protocol.control.quantizers import QuantizerError, quantize_log, quantize_uniform
-from protocol.crypto.errors import CiphertextShapeError
+from protocol.crypto.errors import CiphertextShapeError, NoiseBudgetError
 from protocol.crypto.lwe import Ciphertext, Enc2Ciphertext
 from protocol.crypto.pool import ZeroPool
 from protocol.crypto.rlwe.params import RingParamSet
@@ -173,7 +173,12 @@ class EncryptedAgent:
         # the law on our ciphertexts. _xi_noise_max bounds the state ciphertext we hold (sent
         # back in evolve mode): one step's worst more per accepted step.
         enc_ = self.encoding
-        self._chain_noise_max = enc_.chain_noise_worst(params)
+        self._chain_noise_max = enc_.chain_noise_worst(params, len(law.edges))
+        if self.packed and 2 * self._chain_noise_max >= noise_scale(params):
+            raise NoiseBudgetError(
+                f"the packed step of {len(law.edges)} edges can reach noise "
+                f"{self._chain_noise_max}, not below Δ/2 on {params.name!r} (docs/crypto.md §7.9)"
+            )
         self._state_step_noise_max = enc_.per_step_state_noise_worst(params, gains)
         self._xi_noise_max: dict[int, int] = dict.fromkeys(law.estimating_edges, params.error_max)
         self._grad_max = enc_.gradient_product_bound
@@ -324,19 +329,21 @@ class EncryptedAgent:
     ) -> list[EdgeInput]:
         """The step's inputs packed (docs/crypto.md §7.9): the same integers, fewer ciphertexts.
 
-        Edge k (of K) owns the slots 4k … 4k+3: ē_k at 4k and μ̄_k at 4k+2 of the step's one
-        RLWE A; the j-th estimating edge's ȳ sits at 4(K+j), where its state ξ̄̄ lives too.
-        RGSW(z̄_x + z̄_y·X) ⊠ RGSW(z̃̄) ⊠ A puts z̄_x·z̃̄·ē, z̄_y·z̃̄·ē, z̄_x·z̃̄·μ̄, z̄_y·z̃̄·μ̄ at
-        4k … 4k+3 (X shifts by one; the other slots' products land outside the block).
+        One RLWE A of width L = 4(K + J) (K edges, J of them estimating): ē_k at 4k, μ̄_k at
+        4k+2, and the j-th estimating edge's ȳ at 4(K+j), where its state ξ̄̄ lives too. Edge k's
+        z̄ is RGSW(X^σ·(z̄_x + z̄_y·X)) with σ = k·L, so z̃̄ ⊠ z̄ ⊠ A holds z̄_x·z̃̄·ē, z̄_y·z̃̄·ē,
+        z̄_x·z̃̄·μ̄, z̄_y·z̃̄·μ̄ at σ + 4k … σ + 4k+3 and nothing outside [σ, σ + L): the edges'
+        products sum without touching each other.
         """
         if not pending:
             return []
         big_k = len(pending)
         n_est = sum(1 for p in pending if p[2] is not None)
         width = 4 * (big_k + n_est)
-        if width >= self.params.n:
+        if big_k * width > self.params.n:
             raise QuantizerError(
-                f"{big_k} edges need {width} slots, more than the ring degree {self.params.n}"
+                f"{big_k} edges need {big_k * width} slots, more than the ring degree "
+                f"{self.params.n}"
             )
         a_poly = [0] * width
         xi_polys: list[list[int]] = []
@@ -359,8 +366,8 @@ class EncryptedAgent:
                 xi_polys.append(poly)
         polys: list[list[int]] = []
         for k in range(big_k):
-            polys.extend([enc2_msgs[3 * k : 3 * k + 2], [enc2_msgs[3 * k + 2]]])
-        rgsw = self.ctx.enc2_poly(self._sk, polys, self._rng, pool=self.pool).data
+            polys.extend([[0] * (k * width) + enc2_msgs[3 * k : 3 * k + 2], [enc2_msgs[3 * k + 2]]])
+        rgsw = self.ctx.enc2_poly(self._sk, polys, self._rng, pool=self.pool)
         a_ct = self.ctx.ciphertext(self.ctx.enc_poly(self._sk, [a_poly], self._rng).data[0])
         xis = self.ctx.enc_poly(self._sk, xi_polys, self._rng).data if xi_polys else None
         inputs: list[EdgeInput] = []
@@ -377,12 +384,13 @@ class EncryptedAgent:
                     xi_ct = self.ctx.ciphertext(xis[j])
                     j += 1
                 est_in = EstimatorInput(y=a_ct, mu=a_ct, xi=xi_ct)
-            pe.slots = ([4 * k, 4 * k + 1], [4 * k + 2, 4 * k + 3], [] if slot is None else [slot])
+            at = k * width + 4 * k
+            pe.slots = ([at, at + 1], [at + 2, at + 3], [] if slot is None else [slot])
             inputs.append(
                 EdgeInput(
                     edge=label,
-                    z=self.ctx.enc2_ciphertext(rgsw[2 * k]),
-                    z_inv=self.ctx.enc2_ciphertext(rgsw[2 * k + 1]),
+                    z=rgsw[2 * k],
+                    z_inv=rgsw[2 * k + 1],
                     e=a_ct,
                     estimator=est_in,
                 )
@@ -492,11 +500,20 @@ class EncryptedAgent:
                     slots.extend([pe.slots[1], pe.slots[2]])
         if not self.packed:
             return self._dec_all(parts)
-        for c in parts:
+        # the edge returns one gradient (and one compensation) ciphertext for all edges: each
+        # distinct ciphertext is decrypted once, its slots read per edge
+        index: dict[int, int] = {}
+        unique: list[Ciphertext] = []
+        reads: list[tuple[int, list[int]]] = []
+        for c, where in zip(parts, slots, strict=True):
             if c.shape != ():
                 raise CiphertextShapeError(f"a packed result must have shape (), got {c.shape}")
-        both = self.ctx.ciphertext(np.stack([c.data for c in parts]))
-        m, e = self.ctx.dec_slots_with_noise(self._sk, both, slots)
+            if id(c) not in index:
+                index[id(c)] = len(unique)
+                unique.append(c)
+            reads.append((index[id(c)], where))
+        both = self.ctx.ciphertext(np.stack([c.data for c in unique]))
+        m, e = self.ctx.dec_slots_with_noise(self._sk, both, reads)
         return m, e
 
     def _dec_all(self, parts: Sequence[Ciphertext]) -> tuple[npt.NDArray, npt.NDArray]:

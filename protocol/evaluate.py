@@ -125,7 +125,7 @@ def _evaluate(ctx: Any, keys: EvalKeys, edges: Sequence[EdgeInput]) -> list[Edge
 
 def _check_packed(e: EdgeInput) -> None:
     """Every operand of a packed step (docs/crypto.md §7.9) encrypts one polynomial."""
-    ops = {"z": e.z, "z_inv": e.z_inv, "e": e.e}
+    ops: dict[str, Any] = {"z": e.z, "z_inv": e.z_inv, "e": e.e}
     if e.estimator is not None:
         ops.update(y=e.estimator.y, mu=e.estimator.mu, xi=e.estimator.xi)
     for name, c in ops.items():
@@ -138,37 +138,37 @@ def _check_packed(e: EdgeInput) -> None:
 def _evaluate_packed(ctx: Any, keys: EvalKeys, edges: Sequence[EdgeInput]) -> list[EdgeOutput]:
     """The law on packed ring operands (docs/crypto.md §7.9): the same integers, fewer products.
 
-    Per edge z is RGSW(z̄_x + z̄_y·X) and e one RLWE whose coefficients hold ē (and μ̄, ȳ of
-    estimating edges) at the agent's slots; the agent usually sends one such RLWE for all its
-    edges (the same object as every edge's e, y and mu), so it is decomposed once here. Stage
-    1: z̃̄ ⊠ e per edge and Ḡ ⊠ y per estimating edge; stage 2: z̄ ⊠ (z̃̄ ⊠ e), whose slots hold
-    z̄·z̃̄·ē and z̄·z̃̄·μ̄; stage 3: c̄1 ⊠ and c̄2 ⊠ that one RLWE (one decomposition), and
-    1 ⊠ ξ̄̄. The edge never needs the slot layout: only the agent reads coefficients.
+    Per edge z is RGSW(X^σ_k·(z̄_x + z̄_y·X)); e is one RLWE whose coefficients hold ē (and μ̄,
+    ȳ of estimating edges) at the agent's slots, usually one for all the agent's edges (the same
+    object as every edge's e, y and mu), decomposed once here. Stage 1: z̄ ⊠ e per edge and
+    Ḡ ⊠ y per estimating edge; stage 2: z̃̄ ⊠ (z̄ ⊠ e) per edge, summed over the edges (σ_k puts
+    each edge's products on coefficients of its own); stage 3: c̄1 ⊠ and c̄2 ⊠ that one sum
+    (one decomposition) and 1 ⊠ ξ̄̄ per estimating edge. Every edge's gradient is the same
+    ciphertext, as is every compensation: the edge never needs the slot layout, only the
+    agent reads coefficients.
     """
     for e in edges:
         _check_packed(e)
     for k in (keys.c1, keys.c2, keys.one, keys.gain):
         ctx.prepare_multiplier(k)
-    est_idx = [i for i, e in enumerate(edges) if e.estimator is not None]
-    ests = [edges[i].estimator for i in est_idx]
-    first = ctx.mult_many(
-        [(e.z_inv, e.e) for e in edges] + [(keys.gain, s.y) for s in ests if s is not None]
-    )
-    inner, updates = first[: len(edges)], first[len(edges) :]
-    prods = ctx.mult_many([(e.z, t) for e, t in zip(edges, inner, strict=True)])
-    third = ctx.mult_many(
-        [(keys.c1, p) for p in prods]
-        + [(keys.c2, prods[i]) for i in est_idx]
-        + [(keys.one, s.xi) for s in ests if s is not None]
-    )
-    grads = third[: len(edges)]
-    comps = third[len(edges) : len(edges) + len(est_idx)]
-    carried = third[len(edges) + len(est_idx) :]
+    ests = [e.estimator for e in edges if e.estimator is not None]
+    first = ctx.mult_many([(e.z, e.e) for e in edges] + [(keys.gain, s.y) for s in ests])
+    outer, updates = first[: len(edges)], first[len(edges) :]
+    prods = ctx.mult_many([(e.z_inv, t) for e, t in zip(edges, outer, strict=True)])
+    total = prods[0]
+    for p in prods[1:]:
+        total = ctx.add(total, p)
+    gains = [(keys.c1, total)] + ([(keys.c2, total)] if ests else [])
+    third = ctx.mult_many(gains + [(keys.one, s.xi) for s in ests])
+    grad = third[0]
+    comp = third[1] if ests else None
+    carried = third[len(gains) :]
     out: list[EdgeOutput] = []
-    for i, e in enumerate(edges):
-        if i in est_idx:
-            j = est_idx.index(i)
-            out.append(EdgeOutput(e.edge, grads[i], comps[j], ctx.add(carried[j], updates[j])))
+    j = 0
+    for e in edges:
+        if e.estimator is not None:
+            out.append(EdgeOutput(e.edge, grad, comp, ctx.add(carried[j], updates[j])))
+            j += 1
         else:
-            out.append(EdgeOutput(e.edge, grads[i]))
+            out.append(EdgeOutput(e.edge, grad))
     return out

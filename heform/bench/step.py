@@ -188,12 +188,12 @@ def _bench(family: str, n: int, samples: int, deadline: float, meas: list) -> li
 def ring_wire_bytes(ps: Any, law: Any, mode: str = "evolve") -> dict[str, int]:
     """Bytes of one agent step (agent → edge and back) and of the evaluation keys.
 
-    The ring family's step is packed (docs/crypto.md §7.9). Up, per edge: RGSW(z̄_x + z̄_y·X)
-    and RGSW(z̃̄), seeded; once a step the seeded RLWE A that holds every edge's ē (and the
-    estimating edges' μ̄ and ȳ); per estimating edge the state RLWE(ξ̄̄) (an edge result in
-    evolve mode: whole). Down, per edge: the gradient RLWE (2 slots), and on estimating edges
-    the compensation RLWE (2 slots) and ξ̄̄(t+1), all whole (results have no seed). Keys: RGSW
-    of c̄1, c̄2, 1, Ḡ, seeded.
+    The ring family's step is packed (docs/crypto.md §7.9). Up, per edge: RGSW(X^σ·(z̄_x +
+    z̄_y·X)) and RGSW(z̃̄), seeded; once a step the seeded RLWE A that holds every edge's ē (and
+    the estimating edges' μ̄ and ȳ); per estimating edge the state RLWE(ξ̄̄) (an edge result in
+    evolve mode: whole). Down, once a step: one gradient RLWE (2 slots per edge) and, with an
+    estimating edge, one compensation RLWE; per estimating edge ξ̄̄(t+1); all whole (results
+    have no seed). Keys: RGSW of c̄1, c̄2, 1, Ḡ, seeded.
     """
     from protocol.crypto.rlwe.wire import rgsw_bytes, rlwe_bytes
 
@@ -203,13 +203,14 @@ def ring_wire_bytes(ps: Any, law: Any, mode: str = "evolve") -> dict[str, int]:
         rlwe_s = rlwe_bytes(ps, seeded=True, packed=packed)
         rlwe_f = rlwe_bytes(ps, packed=packed)
         up = rlwe_s if law.edges else 0
-        down = 0
+        down = rlwe_f if law.edges else 0
+        if any(e.estimating for e in law.edges):
+            down += rlwe_f
         for e in law.edges:
             up += 2 * rgsw_s
-            down += rlwe_f
             if e.estimating:
                 up += rlwe_f if mode == "evolve" else rlwe_s
-                down += 2 * rlwe_f
+                down += rlwe_f
         out[f"up{tag}"], out[f"down{tag}"] = up, down
         out[f"step{tag}"] = up + down
         out[f"keys{tag}"] = 4 * rgsw_s

@@ -5,6 +5,11 @@ estimating edges Enc(ȳ_k), Enc(μ̄_k) and the carried state Enc(ξ̄̄_k). Onc
 Enc2(c̄1), Enc2(c̄2), Enc2(1), Enc2(Ḡ) — the agent's private gains as evaluation keys.
 Edge → agent, per edge: the gradient term (2 components), and on estimating edges the
 compensation term (2 components) and ξ̄̄_k(t+1).
+
+On the Ring-LWE/RGSW family the same fields carry the step packed (docs/crypto.md §7.9): z is
+RGSW(X^σ·(z̄_x + z̄_y·X)) of message shape (); e, estimator.y and estimator.mu are one RLWE
+shared by all the agent's edges; every gradient (and compensation) is one RLWE shared by all
+edges, each edge's values at its own coefficients.
 """
 
 from __future__ import annotations

@@ -45,6 +45,7 @@ def noise_scale(params: AnyParams) -> int:
     """L of the LWE scheme, Δ = ⌊Q/t⌋ of the ring family: decryption is exact below half."""
     return params.delta if isinstance(params, RingParamSet) else params.L
 
+
 #: significant figures of the log-quantized factors (defaults)
 SP_GAIN: Final = 1
 SP_Z: Final = 4
@@ -158,9 +159,13 @@ class Encoding:
                 f"L/2 = {scale // 2} for parameter set {params.name!r} (N = {params.n})"
             )
 
-    def chain_noise_worst(self, params: AnyParams) -> int:
-        """Worst-case noise after Enc ×_C z̃̄ ×_C z̄ ×_C c̄ (the deepest chain)."""
-        return chain_noise_worst(params, self.multiplier_bounds)
+    def chain_noise_worst(self, params: AnyParams, edges: int = 1) -> int:
+        """Worst-case noise after Enc ×_C z̃̄ ×_C z̄ ×_C c̄ (the deepest chain).
+
+        On the ring family the law runs packed and sums the products of an agent's ``edges``
+        before the gain (docs/crypto.md §7.9); the LWE chain does not depend on them.
+        """
+        return chain_noise_worst(params, self.multiplier_bounds, edges)
 
     def per_step_state_noise_worst(self, params: AnyParams, gains: ControlGains) -> int:
         """Worst-case noise one evolve step adds to ξ: Enc2(1)×ξ and Enc2(Ḡ)×Enc(ȳ), summed."""
@@ -172,15 +177,16 @@ class Encoding:
         return fresh_digit + self.gain_bar(gains) * params.error_max + fresh_digit
 
 
-def chain_noise_worst(params: AnyParams, multiplier_bounds: tuple[int, ...]) -> int:
+def chain_noise_worst(params: AnyParams, multiplier_bounds: tuple[int, ...], edges: int = 1) -> int:
     """|e| bound of a fresh Enc multiplied by Enc2's with the given plaintext bounds in turn.
 
     One ×_C maps noise e to m·e + D(c)·e_O (see protocol.crypto.noise.mult); on the ring
     family m·e + Σ_i b_i·e_i + a_i·e'_i (protocol.crypto.rlwe.noise.external_product).
     """
     if isinstance(params, RingParamSet):
-        # the ring family runs the law packed: z̄ multiplies as z̄_x + z̄_y·X (§7.9)
-        return ring_noise.chain(params, ring_noise.packed_bounds(multiplier_bounds)).worst
+        # the ring family runs the law packed: z̄ multiplies as X^σ·(z̄_x + z̄_y·X) first, the
+        # edges' products are summed before the gain (§7.9)
+        return ring_noise.packed_law_chain(params, multiplier_bounds, edges).worst
     return noise.chain(params, multiplier_bounds).worst
 
 

@@ -224,18 +224,31 @@ def enc2(
     return RgswCiphertext(ps, add_gadget(ps, z.data, m), z.seed)
 
 
+_GADGET_POLYS: dict[RingParamSet, U64] = {}
+
+
+def _gadget_scales(ps: RingParamSet) -> U64:
+    """(d, k, n): B^i mod q_j in every slot (NTT-domain constant polynomials), cached."""
+    got = _GADGET_POLYS.get(ps)
+    if got is None:
+        consts = gadget_constants(ps, 1)  # (d, k)
+        got = np.ascontiguousarray(np.repeat(consts[:, :, None], ps.n, axis=2))
+        _GADGET_POLYS[ps] = got
+    return got
+
+
 def gadget_polys(ps: RingParamSet, coeffs: Sequence[int]) -> U64:
     """(d, k, n) NTT-domain residues of M·B^i for the polynomial M = Σ_c coeffs[c]·X^c."""
     values = _message(ps, coeffs)
-    out = np.zeros((ps.digits, ps.k, ps.n), dtype=np.uint64)
-    for i in range(ps.digits):
-        g = 1 << (ps.base_bits * i)
-        for c, v in enumerate(values):
-            if v:
-                for j, q in enumerate(ps.primes):
-                    out[i, j, c] = (v * g) % q
-    ntt.forward(out, RnsContext.of(ps).tables)
-    return out
+    ctx = RnsContext.of(ps)
+    m = np.zeros((1, ps.k, ps.n), dtype=np.uint64)
+    for c, v in enumerate(values):
+        if v:
+            for j, q in enumerate(ps.primes):
+                m[0, j, c] = v % q
+    ntt.forward(m, ctx.tables)  # NTT(M·B^i) = NTT(M)·B^i: one transform, d slot-wise products
+    scales = _gadget_scales(ps)
+    return np.stack([ctx.mulmod(m[0], scales[i]) for i in range(ps.digits)])
 
 
 def enc2_poly(
@@ -251,13 +264,19 @@ def enc2_poly(
     this is :func:`enc2` bit for bit. The rows and seeds are those of Z, as in :func:`enc2`.
     """
     ps = sk.params
-    gp = gadget_polys(ps, coeffs)
+    values = _message(ps, coeffs)
     z = pool.take() if pool is not None else rgsw_zero(sk, rng)
-    ctx = RnsContext.of(ps)
-    d = ps.digits
     data = z.data
-    data[:d, 0] = ctx.add(data[:d, 0], gp)
-    data[d:, 1] = ctx.add(data[d:, 1], gp)
+    nonzero = [c for c, v in enumerate(values) if v]
+    if nonzero in ([], [0]):  # a constant: m·B^i in every NTT slot, as enc2 adds it
+        return RgswCiphertext(ps, add_gadget(ps, data, values[0] if values else 0), z.seed)
+    gp = gadget_polys(ps, values)
+    q = RnsContext.of(ps).q[:, None]
+    d = ps.digits
+    for rows, part in ((slice(0, d), 0), (slice(d, 2 * d), 1)):
+        x = data[rows, part]  # a view: Z + M·G in place, residues < q < 2^62
+        np.add(x, gp, out=x)
+        np.subtract(x, q, out=x, where=x >= q)
     return RgswCiphertext(ps, data, z.seed)
 
 

@@ -47,9 +47,10 @@ from protocol.crypto.rlwe.primes import ntt_primes_below
 #: (‖z‖⁻¹ <= 10^3) ×_C z̄ (<= 10^4) ×_C c̄ (gains <= 10); protocol.control.encoding's
 #: DEFAULT_MULTIPLIERS (a test keeps the two equal)
 LAW_CHAIN: Final = (10**3, 10**4, 10)
-#: the packed law (docs/crypto.md §7.9) multiplies by RGSW(z̄_x + z̄_y·X): a polynomial M adds
-#: M·e to the noise, |(M·e)_i| <= ‖M‖₁·‖e‖∞, and ‖z̄_x + z̄_y·X‖₁ <= 2·10^4
-PACKED_LAW_CHAIN: Final = (10**3, 2 * 10**4, 10)
+#: the packed law (docs/crypto.md §7.9) multiplies by RGSW(X^σ·(z̄_x + z̄_y·X)) first: a
+#: polynomial M adds M·e to the noise, |(M·e)_i| <= ‖M‖₁·‖e‖∞, and ‖X^σ·(z̄_x + z̄_y·X)‖₁ <=
+#: 2·10^4; then z̃̄ (10^3), then the sum over the agent's edges, then c̄ (10)
+PACKED_LAW_CHAIN: Final = (2 * 10**4, 10**3, 10)
 #: the planner's least worst-case margin log2((Δ/2)/worst)
 MIN_MARGIN_BITS: Final = 1.0
 
@@ -95,16 +96,28 @@ def law_chain(params: RingParamSet) -> NoiseBound:
 
 
 def packed_bounds(multiplier_bounds: Sequence[int]) -> tuple[int, ...]:
-    """The packed law's ‖M‖₁ bounds from the integer chain's (z̃̄, z̄, c̄): z̄'s doubled."""
+    """The packed law's bounds, in its order, from the integer chain's (z̃̄, z̄, c̄).
+
+    The packed step multiplies by z̄_x + z̄_y·X (‖·‖₁ <= twice z̄'s bound) first, then z̃̄,
+    then c̄ (§7.9).
+    """
     b = [abs(int(m)) for m in multiplier_bounds]
     if len(b) != 3:
         raise ValueError(f"the law's chain has 3 multipliers (z̃̄, z̄, c̄), got {len(b)}")
-    return (b[0], 2 * b[1], b[2])
+    return (2 * b[1], b[0], b[2])
 
 
-def packed_law_chain(params: RingParamSet) -> NoiseBound:
-    """Noise of the packed law's deepest chain RLWE(A) ⊠ z̃̄ ⊠ (z̄_x + z̄_y·X) ⊠ c̄ (§7.9)."""
-    return chain(params, PACKED_LAW_CHAIN)
+def packed_law_chain(
+    params: RingParamSet, multiplier_bounds: Sequence[int] = LAW_CHAIN, edges: int = 1
+) -> NoiseBound:
+    """Noise of a packed step's results (§7.9): A ⊠ z̄ ⊠ z̃̄ per edge, summed over ``edges``, ⊠ c̄.
+
+    Each edge's z̄ ⊠ z̃̄ product has its own fresh Z's, so the edges' noises are independent
+    and their worst cases and variances add before the gain product.
+    """
+    z, zi, c = packed_bounds(multiplier_bounds)
+    one = external_product(params, zi, external_product(params, z, fresh(params)))
+    return external_product(params, c, add(*([one] * max(1, int(edges)))))
 
 
 def fits(params: RingParamSet, bound: NoiseBound) -> bool:

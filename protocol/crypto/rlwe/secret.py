@@ -106,13 +106,18 @@ class RingSecretContext(RingContext):
         polys: Sequence[Sequence[int]],
         rng: CryptoRng | None = None,
         pool: RgswPool | None = None,
-    ) -> RingEnc2Ciphertext:
-        """One RGSW per polynomial M (coefficient lists), Z from ``pool`` when given."""
+    ) -> list[RingEnc2Ciphertext]:
+        """One RGSW (message shape ()) per polynomial M, Z from ``pool`` when given.
+
+        A list, not one batch: each RGSW keeps its pooled Z's array (no copy).
+        """
         rng = rng or CryptoRng()
-        data = np.empty((len(polys), *self._ct2_tail), dtype=np.uint64)
-        for i, p in enumerate(polys):
-            data[i] = keys.enc2_poly(sk, [int(v) for v in p], rng, pool=pool).data
-        return RingEnc2Ciphertext(self.params, data)
+        return [
+            RingEnc2Ciphertext(
+                self.params, keys.enc2_poly(sk, [int(v) for v in p], rng, pool=pool).data
+            )
+            for p in polys
+        ]
 
     def _phases(self, sk: RingSecretKey, flat: U64) -> U64:
         """b + a·s of every ciphertext of (M, 2, k, n) data: residues (M, k, n)."""
@@ -133,21 +138,22 @@ class RingSecretContext(RingContext):
         return (m + t // 2) % t - t // 2, x - delta * m
 
     def dec_slots_with_noise(
-        self, sk: RingSecretKey, c: RingCiphertext, slots: Sequence[Sequence[int]]
+        self, sk: RingSecretKey, c: RingCiphertext, reads: Sequence[tuple[int, Sequence[int]]]
     ) -> tuple[I64, npt.NDArray[Any]]:
-        """(Dec, noise) of coefficients ``slots[i]`` of ciphertext i, flattened in order.
+        """(Dec, noise) of coefficients ``slots`` of ciphertext ``i`` for each (i, slots) read.
 
-        The packed messages of §7.9: one phase per ciphertext, then CRT only at the slots read.
+        The packed messages of §7.9: one phase per ciphertext, then CRT only at the slots read;
+        results flattened in the order of ``reads``.
         """
         self._check_ct(c)
         flat = c.data.reshape((-1, *self._ct_tail))
-        if len(slots) != len(flat):
-            raise CiphertextShapeError(f"{len(slots)} slot lists for {len(flat)} ciphertexts")
         ph = self._phases(sk, flat)
         crt = self.rns._crt
         ms: list[int] = []
         es: list[int] = []
-        for i, where in enumerate(slots):
+        for i, where in reads:
+            if not 0 <= i < len(flat):
+                raise CiphertextShapeError(f"read of ciphertext {i} of {len(flat)}")
             for j in where:
                 m, e = self._decode(sum(w * int(ph[i, r, j]) for r, w in enumerate(crt)))
                 ms.append(m)
@@ -160,7 +166,7 @@ class RingSecretContext(RingContext):
         """(Dec, noise) of every ciphertext's constant coefficient; noise as Python ints."""
         self._check_ct(c)
         flat = c.data.reshape((-1, *self._ct_tail))
-        ms, es = self.dec_slots_with_noise(sk, c, [[0]] * len(flat))
+        ms, es = self.dec_slots_with_noise(sk, c, [(i, [0]) for i in range(len(flat))])
         return ms.reshape(c.shape), es.reshape(c.shape)
 
     def dec(self, sk: RingSecretKey, c: RingCiphertext) -> I64:
