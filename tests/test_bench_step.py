@@ -51,3 +51,17 @@ def test_ring_rows(capsys: pytest.CaptureFixture[str]) -> None:
         assert r["sign_us_median"] is None
     full = get_ring_preset("rlwe-4096")
     assert ring_wire_bytes(full, law)["keys"] == 4 * rgsw_bytes(full, seeded=True) == 3_145_856
+
+
+def test_ring_step_wire_bytes_meet_the_target() -> None:
+    """The packed step (docs/crypto.md §7.9): 4 RGSW + 1 RLWE + ξ̄̄ up, 3 RLWE down ≤ 4 MB."""
+    from heform.bench.step import RING_TARGET_WIRE_BYTES, ring_wire_bytes
+    from protocol.control.scenario import paper_scenario
+    from protocol.crypto.rlwe.params import get_ring_preset
+    from protocol.crypto.rlwe.wire import rgsw_bytes, rlwe_bytes
+
+    ps = get_ring_preset("rlwe-4096")
+    sizes = ring_wire_bytes(ps, paper_scenario().agent_law(0))
+    up = 4 * rgsw_bytes(ps, seeded=True) + rlwe_bytes(ps, seeded=True) + rlwe_bytes(ps)
+    assert (sizes["up"], sizes["down"]) == (up, 3 * rlwe_bytes(ps))
+    assert sizes["step"] == 3_735_712 <= RING_TARGET_WIRE_BYTES
