@@ -81,6 +81,8 @@ def _evaluate(ctx: Any, keys: EvalKeys, edges: Sequence[EdgeInput]) -> list[Edge
     # each family's operations accept only that family's ciphertexts
     if not edges:
         return []
+    if getattr(ctx, "packs_polynomials", False) and all(e.z.shape == () for e in edges):
+        return _evaluate_packed(ctx, keys, edges)
     for e in edges:
         _check_shapes(e)
     for k in (keys.c1, keys.c2, keys.one, keys.gain):
@@ -118,4 +120,55 @@ def _evaluate(ctx: Any, keys: EvalKeys, edges: Sequence[EdgeInput]) -> list[Edge
             )
         else:
             out.append(EdgeOutput(e.edge, g))
+    return out
+
+
+def _check_packed(e: EdgeInput) -> None:
+    """Every operand of a packed step (docs/crypto.md §7.9) encrypts one polynomial."""
+    ops: dict[str, Any] = {"z": e.z, "z_inv": e.z_inv, "e": e.e}
+    if e.estimator is not None:
+        ops.update(y=e.estimator.y, mu=e.estimator.mu, xi=e.estimator.xi)
+    for name, c in ops.items():
+        if c.shape != ():
+            raise CiphertextShapeError(
+                f"edge {e.edge}: packed {name} must have message shape (), got {c.shape}"
+            )
+
+
+def _evaluate_packed(ctx: Any, keys: EvalKeys, edges: Sequence[EdgeInput]) -> list[EdgeOutput]:
+    """The law on packed ring operands (docs/crypto.md §7.9): the same integers, fewer products.
+
+    Per edge z is RGSW(X^σ_k·(z̄_x + z̄_y·X)); e is one RLWE whose coefficients hold ē (and μ̄,
+    ȳ of estimating edges) at the agent's slots, usually one for all the agent's edges (the same
+    object as every edge's e, y and mu), decomposed once here. Stage 1: z̄ ⊠ e per edge and
+    Ḡ ⊠ y per estimating edge; stage 2: z̃̄ ⊠ (z̄ ⊠ e) per edge, summed over the edges (σ_k puts
+    each edge's products on coefficients of its own); stage 3: c̄1 ⊠ and c̄2 ⊠ that one sum
+    (one decomposition) and 1 ⊠ ξ̄̄ per estimating edge. Every edge's gradient is the same
+    ciphertext, as is every compensation: the edge never needs the slot layout, only the
+    agent reads coefficients.
+    """
+    for e in edges:
+        _check_packed(e)
+    for k in (keys.c1, keys.c2, keys.one, keys.gain):
+        ctx.prepare_multiplier(k)
+    ests = [e.estimator for e in edges if e.estimator is not None]
+    first = ctx.mult_many([(e.z, e.e) for e in edges] + [(keys.gain, s.y) for s in ests])
+    outer, updates = first[: len(edges)], first[len(edges) :]
+    prods = ctx.mult_many([(e.z_inv, t) for e, t in zip(edges, outer, strict=True)])
+    total = prods[0]
+    for p in prods[1:]:
+        total = ctx.add(total, p)
+    gains = [(keys.c1, total)] + ([(keys.c2, total)] if ests else [])
+    third = ctx.mult_many(gains + [(keys.one, s.xi) for s in ests])
+    grad = third[0]
+    comp = third[1] if ests else None
+    carried = third[len(gains) :]
+    out: list[EdgeOutput] = []
+    j = 0
+    for e in edges:
+        if e.estimator is not None:
+            out.append(EdgeOutput(e.edge, grad, comp, ctx.add(carried[j], updates[j])))
+            j += 1
+        else:
+            out.append(EdgeOutput(e.edge, grad))
     return out

@@ -224,6 +224,62 @@ def enc2(
     return RgswCiphertext(ps, add_gadget(ps, z.data, m), z.seed)
 
 
+_GADGET_POLYS: dict[RingParamSet, U64] = {}
+
+
+def _gadget_scales(ps: RingParamSet) -> U64:
+    """(d, k, n): B^i mod q_j in every slot (NTT-domain constant polynomials), cached."""
+    got = _GADGET_POLYS.get(ps)
+    if got is None:
+        consts = gadget_constants(ps, 1)  # (d, k)
+        got = np.ascontiguousarray(np.repeat(consts[:, :, None], ps.n, axis=2))
+        _GADGET_POLYS[ps] = got
+    return got
+
+
+def gadget_polys(ps: RingParamSet, coeffs: Sequence[int]) -> U64:
+    """(d, k, n) NTT-domain residues of M·B^i for the polynomial M = Σ_c coeffs[c]·X^c."""
+    values = _message(ps, coeffs)
+    ctx = RnsContext.of(ps)
+    m = np.zeros((1, ps.k, ps.n), dtype=np.uint64)
+    for c, v in enumerate(values):
+        if v:
+            for j, q in enumerate(ps.primes):
+                m[0, j, c] = v % q
+    ntt.forward(m, ctx.tables)  # NTT(M·B^i) = NTT(M)·B^i: one transform, d slot-wise products
+    scales = _gadget_scales(ps)
+    return np.stack([ctx.mulmod(m[0], scales[i]) for i in range(ps.digits)])
+
+
+def enc2_poly(
+    sk: RingSecretKey,
+    coeffs: Sequence[int],
+    rng: CryptoRng | None = None,
+    *,
+    pool: RgswPool | None = None,
+) -> RgswCiphertext:
+    """RGSW(M) = Z + M·G for the polynomial M = Σ_c coeffs[c]·X^c (docs/crypto.md §7.9).
+
+    RGSW(M) ⊠ RLWE(x) decrypts to the negacyclic product M·x; with M = m (one coefficient)
+    this is :func:`enc2` bit for bit. The rows and seeds are those of Z, as in :func:`enc2`.
+    """
+    ps = sk.params
+    values = _message(ps, coeffs)
+    z = pool.take() if pool is not None else rgsw_zero(sk, rng)
+    data = z.data
+    nonzero = [c for c, v in enumerate(values) if v]
+    if nonzero in ([], [0]):  # a constant: m·B^i in every NTT slot, as enc2 adds it
+        return RgswCiphertext(ps, add_gadget(ps, data, values[0] if values else 0), z.seed)
+    gp = gadget_polys(ps, values)
+    q = RnsContext.of(ps).q[:, None]
+    d = ps.digits
+    for rows, part in ((slice(0, d), 0), (slice(d, 2 * d), 1)):
+        x = data[rows, part]  # a view: Z + M·G in place, residues < q < 2^62
+        np.add(x, gp, out=x)
+        np.subtract(x, q, out=x, where=x >= q)
+    return RgswCiphertext(ps, data, z.seed)
+
+
 class RgswPool:
     """A bounded pool of RGSW-of-zero blocks Z, refilled by a daemon thread.
 
