@@ -13,6 +13,7 @@ Every test is marked by where it runs, automatically (pytest_collection_modifyit
 from __future__ import annotations
 
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Final
 
 from runtime.process import limit_blas_threads
@@ -122,3 +123,19 @@ def inproc_router() -> Iterator[str]:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with zenoh.open(build_config(ZenohOptions(listen=(endpoint,)), mode="router")):
         yield endpoint
+
+
+@pytest.fixture
+def tls_dir(tmp_path: Path) -> Path:
+    """A copy of deploy/tls-acl with fresh test certificates from its own script."""
+    import shutil
+    import subprocess
+
+    tls_acl = Path(__file__).resolve().parent.parent / "deploy" / "tls-acl"
+    d = tmp_path / "tls-acl"
+    shutil.copytree(tls_acl, d, ignore=shutil.ignore_patterns("certs"))
+    r = subprocess.run(
+        ["bash", str(d / "make-certs.sh")], capture_output=True, text=True, timeout=120
+    )
+    assert r.returncode == 0, r.stderr
+    return d

@@ -47,17 +47,6 @@ OWN_SEQ: Final[int] = 4_343_434_343
 needs_openssl = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl missing")
 
 
-@pytest.fixture
-def tls_dir(tmp_path: Path) -> Path:
-    """A copy of deploy/tls-acl with fresh certificates from its own script."""
-    d = tmp_path / "tls-acl"
-    shutil.copytree(TLS_ACL, d, ignore=shutil.ignore_patterns("certs"))
-    r = subprocess.run(["bash", str(d / "make-certs.sh")], capture_output=True, text=True,
-                       timeout=120)  # fmt: skip
-    assert r.returncode == 0, r.stderr
-    return d
-
-
 @dataclass
 class Tap:
     """A session's subscriptions and everything they received (key, payload)."""

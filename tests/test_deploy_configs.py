@@ -41,17 +41,6 @@ def test_every_config_loads(path: Path) -> None:
     assert cfg.get_json("scouting/multicast/enabled") == "false"
 
 
-@pytest.fixture
-def tls_dir(tmp_path: Path) -> Path:
-    """A copy of deploy/tls-acl with fresh test certificates from its script."""
-    d = tmp_path / "tls-acl"
-    shutil.copytree(TLS_ACL, d, ignore=shutil.ignore_patterns("certs"))
-    r = subprocess.run(["bash", str(d / "make-certs.sh")], capture_output=True, text=True,
-                       timeout=120)  # fmt: skip
-    assert r.returncode == 0, r.stderr
-    return d
-
-
 @needs_openssl
 def test_make_certs_script(tls_dir: Path) -> None:
     certs = tls_dir / "certs"
