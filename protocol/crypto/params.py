@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from functools import cached_property
-from typing import Final, Literal
+from typing import Final, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
@@ -25,6 +25,19 @@ SecretKind = Literal["uniform", "ternary", "gaussian"]
 #: messages and Dec results travel as int64, so p and L must stay well inside it
 P_MAX: Final = 1 << 62
 L_MAX: Final = 1 << 60
+
+
+M = TypeVar("M", bound=BaseModel)
+
+
+def validated(model: type[M], data: dict[str, object], what: str) -> M:
+    """``model`` validated from ``data``; the first complaint as a ParameterError."""
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        cause = exc.errors()[0]
+        where = ".".join(str(x) for x in cause.get("loc", ())) or "parameters"
+        raise ParameterError(f"invalid {what}: {where}: {cause['msg']}") from None
 
 
 class ParamSet(BaseModel):
@@ -143,13 +156,7 @@ class ParamSet(BaseModel):
         """A validated copy with some fields changed (invalid values raise ParameterError)."""
         # model_copy(update=...) would skip validation and copy the cached security estimate
         # of the old set, so rebuild from the fields instead.
-        data = {**self.model_dump(), **changes}
-        try:
-            return ParamSet.model_validate(data)
-        except ValidationError as exc:
-            cause = exc.errors()[0]
-            where = ".".join(str(x) for x in cause.get("loc", ())) or "parameters"
-            raise ParameterError(f"invalid parameter set: {where}: {cause['msg']}") from None
+        return validated(ParamSet, {**self.model_dump(), **changes}, "parameter set")
 
     def with_n(self, n: int) -> ParamSet:
         """The same set with key length N replaced (name suffixed)."""

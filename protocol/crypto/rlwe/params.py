@@ -19,9 +19,10 @@ import math
 from functools import cached_property
 from typing import Final, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from protocol.crypto.errors import ParameterError
+from protocol.crypto.params import validated
 from protocol.crypto.rlwe.primes import is_prime
 from protocol.crypto.security import SecurityEstimate, estimate_security
 
@@ -203,13 +204,7 @@ class RingParamSet(BaseModel):
     # -- copies ----------------------------------------------------------------------------
     def replace(self, **changes: object) -> RingParamSet:
         """A validated copy with some fields changed (invalid values raise ParameterError)."""
-        data = {**self.model_dump(), **changes}
-        try:
-            return RingParamSet.model_validate(data)
-        except ValidationError as exc:
-            cause = exc.errors()[0]
-            where = ".".join(str(x) for x in cause.get("loc", ())) or "parameters"
-            raise ParameterError(f"invalid ring parameter set: {where}: {cause['msg']}") from None
+        return validated(RingParamSet, {**self.model_dump(), **changes}, "ring parameter set")
 
     def with_n(self, n: int) -> RingParamSet:
         """The same primes and gadget at ring degree n (name suffixed); for tests at small n."""
