@@ -66,20 +66,24 @@ def _list() -> int:
             )
         )
         flags.append(_flags(ps))
-    widths = [max(len(r[k]) for r in rows) for k in range(len(header))]
-    numeric = {1, 2, 3, 5, 8, 9}
-    for r, flag in zip(rows, ["FLAGS", *flags], strict=True):
-        cells = [
-            c.rjust(w) if k in numeric else c.ljust(w)
-            for k, (c, w) in enumerate(zip(r, widths, strict=True))
-        ]
-        print("  ".join(cells) + "  " + flag)
+    _print_table(rows, flags, numeric={1, 2, 3, 5, 8, 9})
     print()
     print("bits: core-SVP estimate 0.292·β (primal uSVP); HE-std: the HomomorphicEncryption.org")
     print("cost model. Any preset takes another key length as NAME@N<n>, e.g. paper@N30.")
     print()
     _list_ring()
     return 0
+
+
+def _print_table(rows: list[tuple[str, ...]], flags: list[str], numeric: set[int]) -> None:
+    """Aligned columns (numbers right-aligned), a FLAGS column last."""
+    widths = [max(len(r[k]) for r in rows) for k in range(len(rows[0]))]
+    for r, flag in zip(rows, ["FLAGS", *flags], strict=True):
+        cells = [
+            c.rjust(w) if k in numeric else c.ljust(w)
+            for k, (c, w) in enumerate(zip(r, widths, strict=True))
+        ]
+        print("  ".join(cells) + "  " + flag)
 
 
 def _list_ring() -> None:
@@ -109,14 +113,7 @@ def _list_ring() -> None:
             )
         )
         flags.append("DEMONSTRATION" if ps.demonstration else "")
-    widths = [max(len(r[k]) for r in rows) for k in range(len(header))]
-    numeric = {1, 2, 6, 8, 9}
-    for r, flag in zip(rows, ["FLAGS", *flags], strict=True):
-        cells = [
-            c.rjust(w) if k in numeric else c.ljust(w)
-            for k, (c, w) in enumerate(zip(r, widths, strict=True))
-        ]
-        print("  ".join(cells) + "  " + flag)
+    _print_table(rows, flags, numeric={1, 2, 6, 8, 9})
     print()
     print("bits: core-SVP; HE-std: the HomomorphicEncryption.org model; HE row: the standard's")
     print("largest log2 Q at 128 bits for this n (ternary secret). NAME@N<n> keeps the primes and")
