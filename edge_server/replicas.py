@@ -51,10 +51,9 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Final, Literal
 
-import msgpack
-
 from protocol import keys as K
 from protocol.messages import MAX_SEQ
+from protocol.peek import peek
 from protocol.wire import ErrorCode, ProtocolError
 
 if TYPE_CHECKING:
@@ -105,42 +104,10 @@ def rendezvous_owner(members: Iterable[str], fleet: str, agent_id: int) -> str:
     return max(members, key=lambda e: (rendezvous_weight(fleet, e, agent_id), e))
 
 
-#: canonical messages put ``seq`` within their first few hundred bytes (before any block)
-_PEEK_PREFIX: Final[int] = 1024
-
-
 def peek_seq(payload: bytes) -> int | None:
     """The ``seq`` of an encoded step without decoding its ciphertexts; None if unreadable."""
-    try:
-        return _peek_seq(memoryview(payload)[:_PEEK_PREFIX], len(payload))
-    except msgpack.OutOfData:
-        pass  # seq is not in the prefix (a non-canonical field order): read it all
-    except Exception:  # hostile bytes: no seq, nothing remembered
-        return None
-    try:
-        return _peek_seq(payload, len(payload))
-    except Exception:
-        return None
-
-
-def _peek_seq(data: bytes | memoryview, size: int) -> int | None:
-    unpacker = msgpack.Unpacker(
-        raw=False,
-        max_buffer_size=max(size, 1),
-        max_str_len=4096,
-        max_bin_len=size,
-        max_array_len=64,
-        max_map_len=16,
-        max_ext_len=0,
-    )
-    unpacker.feed(data)
-    for _ in range(unpacker.read_map_header()):
-        key = unpacker.unpack()
-        if key == "seq":
-            seq = unpacker.unpack()
-            return seq if type(seq) is int and 0 <= seq <= MAX_SEQ else None
-        unpacker.skip()
-    return None
+    seq = peek(payload, "seq")
+    return seq if type(seq) is int and 0 <= seq <= MAX_SEQ else None
 
 
 @dataclass(frozen=True)

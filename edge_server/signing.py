@@ -39,10 +39,9 @@ def public_key_path(path: Path) -> Path:
 POLICY: Final = FilePolicy(what="signing key", error=SigningKeyError, max_bytes=_MAX_KEY_FILE)
 
 
-def _pem(signer: EdgeSigner, path: Path) -> bytes:
-    """The key's PEM, and its public half written beside it (a trust-file line)."""
+def _write_public(signer: EdgeSigner, path: Path) -> None:
+    """The key's public half beside it, as a trust-file line (``PATH.pub``)."""
     public_key_path(path).write_text(format_public_key(signer.public_key) + "\n")
-    return signer.to_pem()
 
 
 def _parse(path: Path, data: bytes) -> EdgeSigner:
@@ -56,7 +55,7 @@ def create_signing_key(path: Path) -> EdgeSigner:
     """Make a fresh key at ``path`` (0600, must not exist) and ``PATH.pub``; return it."""
     signer = EdgeSigner.generate()
     create_private(Path(path), signer.to_pem(), POLICY)
-    _pem(signer, Path(path))
+    _write_public(signer, Path(path))
     return signer
 
 
@@ -71,6 +70,6 @@ def load_or_create_signing_key(path: Path) -> EdgeSigner:
     fresh = EdgeSigner.generate()
     data, created = read_or_create(path, fresh.to_pem, POLICY)
     if created:
-        _pem(fresh, path)
+        _write_public(fresh, path)
         return fresh
     return _parse(path, data)

@@ -34,10 +34,11 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Final, Literal
 
-import msgpack
 from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
+
+from protocol.peek import peek
 
 __all__ = [
     "ATTACHMENT_BYTES",
@@ -65,8 +66,6 @@ PUBLIC_KEY_PREFIX: Final = "ed25519:"
 _KEY_RE: Final = re.compile(r"^ed25519:([0-9a-f]{64})$")
 _KSID_RE: Final = re.compile(r"^[0-9a-f]{64}$")
 _NO_KEY_SET: Final = bytes(32)
-#: canonical messages put key_set_id within their first fields (before any ciphertext)
-_PEEK_PREFIX: Final = 512
 
 ReplyType = Literal["register_ack", "result", "error"]
 REPLY_TYPES: Final[frozenset[str]] = frozenset({"register_ack", "result", "error"})
@@ -256,23 +255,5 @@ def peek_key_set_id(payload: bytes | memoryview) -> str | None:
     An error reply names the request's key set in its signature, so the agent can tell it
     answers its own request; a request too broken to name one gets the zero key set.
     """
-    try:
-        up = msgpack.Unpacker(
-            raw=False,
-            max_buffer_size=_PEEK_PREFIX,
-            max_str_len=256,
-            max_bin_len=_PEEK_PREFIX,
-            max_array_len=64,
-            max_map_len=16,
-            max_ext_len=0,
-        )
-        up.feed(memoryview(payload)[:_PEEK_PREFIX])
-        for _ in range(up.read_map_header()):
-            name = up.unpack()
-            if name == "key_set_id":
-                value = up.unpack()
-                return value if isinstance(value, str) and _KSID_RE.match(value) else None
-            up.skip()
-    except Exception:  # hostile or truncated bytes: no key set named
-        return None
-    return None
+    value = peek(payload, "key_set_id")
+    return value if isinstance(value, str) and _KSID_RE.match(value) else None
